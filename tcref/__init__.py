@@ -1,0 +1,18 @@
+"""tcref: a readable reference implementation of transform-consistency relocalization.
+
+Kasper, Nobre, Heckman, Keivan, *Unsupervised Metric Relocalization Using Transform
+Consistency Loss*, CoRL 2020. Each equation of the paper has one home here:
+
+- ``tcref.se3``      SE(3)/SO(3) exp, log, hat, vee, inverse, action, adjoint
+- ``tcref.camera``   pinhole projection, backprojection, intrinsics per pyramid level
+- ``tcref.warp``     warping reference pixels into the query, bilinear sampling
+- ``tcref.robust``   the Huber norm and its IRLS weight
+- ``tcref.align``    inverse-compositional Gauss-Newton, one level and the pyramid
+- ``tcref.losses``   transform consistency and transform accuracy losses
+- ``tcref.net``      the DispNet-like feature + saliency network
+- ``tcref.data``     reading the bundled dataset ``data_small/``
+
+Run ``python -m tcref --help`` for the command line.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,39 @@
+"""The command line: ``python -m tcref <command> [--help]``.
+
+Each command lives in the module that owns its work; that module provides
+``configure_parser(parser)`` and ``main(args) -> int``. A mistake in the user's
+input (a missing file, a wrong shape, a folder that would be overwritten) ends in one
+line naming what is wrong and exit status 2, not a traceback.
+"""
+
+import argparse
+import importlib
+import sys
+
+COMMANDS = {  # command -> (module, one-line help)
+    "demo": ("tcref.demo", "relocalize the bundled test pairs with every method; print the table"),
+    "train": ("tcref.train", "train the feature + saliency network (the paper's schedule)"),
+    "evaluate": ("tcref.evaluate", "the relocalization benchmark: results.json and plots"),
+    "bench": ("tcref.bench", "speed: ms per registration, triplets/s of training (JSON)"),
+    "make-data": ("tcref.synth.cli", "render the bundled dataset data_small/ from a seed"),
+}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m tcref", description="tcref: transform-consistency relocalization, the reference implementation.")
+    sub = parser.add_subparsers(dest="command", metavar="command", required=True)
+    chosen = (argv if argv is not None else sys.argv[1:])[:1]
+    for name, (module, help_text) in COMMANDS.items():
+        command_parser = sub.add_parser(name, help=help_text, description=help_text)
+        if chosen == [name]:  # import only the module of the command being run
+            importlib.import_module(module).configure_parser(command_parser)
+    args = parser.parse_args(argv)
+    try:
+        return importlib.import_module(COMMANDS[args.command][0]).main(args)
+    except (ValueError, FileNotFoundError, FileExistsError) as error:
+        print(f"python -m tcref {args.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+r"""Warping reference pixels into the query image, and bilinear sampling.
+
+Every reference pixel :math:`u` with depth :math:`D_r(u)` lands in the query at
+
+.. math::
+    u' = \pi\big(K_q\, T_{q,r}\, \pi^{-1}(u, D_r(u))\big),
+
+the map of Eq. (photometric-error) of the paper. Pixel coordinates follow
+``tcref.camera`` (pixel centres at integers, ``(x, y)`` order). A warped pixel is
+**valid** when its reference depth is positive, the point lies in front of the query
+camera, and it lands inside the query image, :math:`0 \le x' \le W-1`,
+:math:`0 \le y' \le H-1`, where all four bilinear neighbours exist.
+"""
+
+import torch
+import torch.nn.functional as F
+
+from tcref import camera, se3
+from tcref.checks import check_batch, check_image, check_tensor
+
+
+def warp_coords(depth_r, K_r, K_q, T_q_r):
+    r"""Where each reference pixel lands in the query: :math:`u' = \pi(K_q T_{q,r} \pi^{-1}(u, D_r(u)))`.
+
+    Args:
+        depth_r: ``(B, 1, H, W)`` reference depth (metres, 0 = invalid).
+        K_r: ``(B, 3, 3)`` reference intrinsics.
+        K_q: ``(B, 3, 3)`` query intrinsics (the query image is ``H × W`` too).
+        T_q_r: ``(B, 4, 4)`` pose mapping reference-frame points to the query frame.
+
+    Returns:
+        uv: ``(B, H, W, 2)`` query pixel coordinates ``(x, y)`` of every reference pixel.
+        valid: ``(B, 1, H, W)`` bool, see the module docstring.
+    """
+    check_image(depth_r, "depth_r", channels=1)
+    for name, x, shape in (("K_r", K_r, (3, 3)), ("K_q", K_q, (3, 3)), ("T_q_r", T_q_r, (4, 4))):
+        check_tensor(x, name, shape)
+        if x.dim() != 3:
+            raise ValueError(f"{name}: expected shape (B, {shape[0]}, {shape[1]}), got {tuple(x.shape)}")
+        check_batch("depth_r", depth_r, name, x)
+    B, _, H, W = depth_r.shape
+    p_r = camera.backproject(depth_r, K_r)  # (B, H*W, 3)
+    p_q = se3.act(T_q_r, p_r)  # (B, H*W, 3)
+    uv = camera.project(p_q, K_q)  # (B, H*W, 2)
+    inside = (uv[..., 0] >= 0) & (uv[..., 0] <= W - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= H - 1)
+    valid = (depth_r.reshape(B, -1) > 0) & (p_q[..., 2] > camera.MIN_DEPTH) & inside  # (B, H*W)
+    return uv.reshape(B, H, W, 2), valid.reshape(B, 1, H, W)
+
+
+def sample(image, uv):
+    r"""Bilinear interpolation of ``image`` at pixel coordinates ``uv``.
+
+    Built on :func:`torch.nn.functional.grid_sample` with ``align_corners=True``, which
+    maps the normalised coordinate -1 to the centre of the first pixel, so pixel
+    ``x`` becomes :math:`2x/(W-1) - 1`. Samples outside the image read zeros
+    (``padding_mode="zeros"``); :func:`warp_coords` marks them invalid.
+
+    Args:
+        image: ``(B, C, H, W)``.
+        uv: ``(B, H', W', 2)`` pixel coordinates ``(x, y)`` in ``image``.
+
+    Returns:
+        ``(B, C, H', W')``, differentiable with respect to ``image`` and ``uv``.
+    """
+    check_image(image, "image")
+    check_tensor(uv, "uv", (2,))
+    if uv.dim() != 4:
+        raise ValueError(f"uv: expected shape (B, H', W', 2), got {tuple(uv.shape)}")
+    check_batch("image", image, "uv", uv)
+    H, W = image.shape[-2:]
+    scale = uv.new_tensor([2 / max(W - 1, 1), 2 / max(H - 1, 1)])
+    grid = uv * scale - 1  # (B, H', W', 2) in [-1, 1]
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+
+
+def J_warp(p, K):
+    r"""The Jacobian of a pixel with respect to a twist applied to its point.
+
+    For :math:`u(\delta) = \pi(K \exp(\delta)\, p)`, with
+    :math:`\exp(\delta) p \approx p + \rho + \omega \times p` for
+    :math:`\delta = (\rho, \omega)`:
+
+    .. math::
+        \frac{\partial u}{\partial \delta}\Big|_{\delta = 0}
+            = J_\pi(p) \begin{bmatrix} I_3 & -[p]_\times \end{bmatrix}.
+
+    Inverse-compositional alignment (``tcref.align``) evaluates it once, at the
+    reference points.
+
+    Args:
+        p: ``(..., N, 3)`` points in the camera frame.
+        K: ``(..., 3, 3)`` intrinsics.
+
+    Returns:
+        ``(..., N, 2, 6)``.
+    """
+    J_p = camera.J_project(p, K)  # (..., N, 2, 3)
+    eye = torch.eye(3, dtype=p.dtype, device=p.device).expand(p.shape[:-1] + (3, 3))
+    J_point = torch.cat([eye, -se3.skew(p)], -1)  # (..., N, 3, 6)
+    return J_p @ J_point
