@@ -18,6 +18,10 @@ import torch.nn.functional as F
 from tcref import camera, se3
 from tcref.checks import check_batch, check_image, check_tensor
 
+# Pixels this close outside the image (in pixels) still count as inside, so that the
+# border pixels of an identity warp do not flicker invalid with floating-point rounding.
+INSIDE_TOLERANCE = 1e-4
+
 
 def warp_coords(depth_r, K_r, K_q, T_q_r):
     r"""Where each reference pixel lands in the query: :math:`u' = \pi(K_q T_{q,r} \pi^{-1}(u, D_r(u)))`.
@@ -42,7 +46,8 @@ def warp_coords(depth_r, K_r, K_q, T_q_r):
     p_r = camera.backproject(depth_r, K_r)  # (B, H*W, 3)
     p_q = se3.act(T_q_r, p_r)  # (B, H*W, 3)
     uv = camera.project(p_q, K_q)  # (B, H*W, 2)
-    inside = (uv[..., 0] >= 0) & (uv[..., 0] <= W - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= H - 1)
+    x, y, e = uv[..., 0], uv[..., 1], INSIDE_TOLERANCE
+    inside = (x >= -e) & (x <= W - 1 + e) & (y >= -e) & (y <= H - 1 + e)
     valid = (depth_r.reshape(B, -1) > 0) & (p_q[..., 2] > camera.MIN_DEPTH) & inside  # (B, H*W)
     return uv.reshape(B, H, W, 2), valid.reshape(B, 1, H, W)
 
