@@ -1,0 +1,35 @@
+"""``python -m tcref make-data``: render the bundled dataset (``data_small/``) from a seed.
+
+    python -m tcref make-data                               # data_small/ from seed 0 (refuses to overwrite)
+    python -m tcref make-data --out data_small --force      # rebuild it in place (keeps models/)
+    python -m tcref make-data --size tiny --out /tmp/tiny   # a few frames, for tests
+
+The same seed gives byte-identical files (on one machine and library versions), with any
+number of ``--workers``.
+"""
+
+import time
+
+from tcref.synth import writer
+
+
+def configure_parser(parser):
+    """Add make-data's options to ``parser`` (an ``argparse.ArgumentParser``)."""
+    parser.add_argument("--seed", type=int, default=0, help="seed of the dataset (default 0)")
+    parser.add_argument("--out", default="data_small", help="folder to write (default data_small)")
+    parser.add_argument("--force", action="store_true",
+                        help="replace --out if it is not empty (its models/ folder is kept)")
+    parser.add_argument("--size", choices=sorted(writer.SIZES), default="bundled",
+                        help="bundled: data_small as shipped; tiny: a few frames, for tests (default bundled)")
+    parser.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
+
+
+def main(args):
+    """Generate the dataset; returns the exit status."""
+    start = time.perf_counter()
+    manifest = writer.generate(args.out, seed=args.seed, size=args.size, workers=args.workers, force=args.force)
+    stats = manifest["statistics"]
+    print(f"wrote {stats['frames']} frames, {stats['train_triplets']['count']} train triplets, "
+          f"{stats['test_triplets']['count']} test triplets and {stats['test_pairs']['count']} test pairs "
+          f"to {args.out} in {time.perf_counter() - start:.0f} s")
+    return 0

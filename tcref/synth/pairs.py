@@ -1,0 +1,59 @@
+r"""Choosing training triplets :math:`\{r_0, r_1, q\}` and test pairs from the traversals' poses.
+
+As in the paper (§3.1, §4.1): :math:`r_0` and :math:`r_1` are two frames of **one**
+traversal a few metres apart (``R1_OFFSETS`` frames, ~3 m each), whose relative pose
+:math:`T_{r_0 r_1}` a visual odometry would give; :math:`q` is a frame of **another**
+traversal of the same town, whose camera is within ``MAX_DISTANCE`` metres and
+``MAX_ANGLE`` degrees of :math:`r_0`'s (the "GPS" that says the views overlap). Among the
+candidates :math:`q` is drawn with weight :math:`e^{-\ell/\lambda}` for a baseline
+:math:`\ell`, which gives a median baseline near the paper's 1.25 m. The poses are
+``T_w_c`` (camera to world); the baseline is :math:`\|t_{w q} - t_{w r_0}\|` and the angle
+that of the rotation :math:`R_{w r_0}^\top R_{w q}`.
+"""
+
+import numpy as np
+
+MAX_DISTANCE = 6.0  # m between the cameras of r0 and q
+MAX_ANGLE = 15.0  # deg between the cameras of r0 and q
+R1_OFFSETS = (-2, -1, 1, 2)  # frames between r0 and r1 in their traversal
+BASELINE_SCALE = 0.9  # m, lambda of the weight exp(-baseline / lambda)
+
+
+def baseline_and_angle(T_a, T_b):
+    """Distance (m) and rotation angle (deg) between camera poses ``T_a``, ``T_b`` (..., 4, 4)."""
+    distance = np.linalg.norm(T_a[..., :3, 3] - T_b[..., :3, 3], axis=-1)
+    R = np.swapaxes(T_a[..., :3, :3], -1, -2) @ T_b[..., :3, :3]
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    return distance, np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def sample_triplets(poses, rng, per_frame):
+    """Up to ``per_frame`` triplets for every frame r0 of every traversal.
+
+    Args:
+        poses: dict sequence name -> (F, 4, 4) ``T_w_c`` of the traversals of one town.
+        rng: ``numpy.random.Generator``.
+        per_frame: triplets drawn per r0 (distinct q).
+
+    Returns:
+        list of ``(sequence_r, r0, r1, sequence_q, q)`` (names and frame indices).
+    """
+    names = list(poses)
+    everything = np.concatenate([poses[n] for n in names])  # (N, 4, 4)
+    owner = np.concatenate([np.full(len(poses[n]), k) for k, n in enumerate(names)])
+    index = np.concatenate([np.arange(len(poses[n])) for n in names])
+    triplets = []
+    for k, name in enumerate(names):
+        for r0, T_w_r0 in enumerate(poses[name]):
+            r1_options = [r0 + o for o in R1_OFFSETS if 0 <= r0 + o < len(poses[name])]
+            distance, angle = baseline_and_angle(T_w_r0, everything)
+            candidates = np.flatnonzero((owner != k) & (distance <= MAX_DISTANCE) & (angle <= MAX_ANGLE))
+            if not r1_options or len(candidates) == 0:
+                continue
+            weight = np.exp(-distance[candidates] / BASELINE_SCALE)
+            chosen = rng.choice(candidates, size=min(per_frame, len(candidates)), replace=False,
+                                p=weight / weight.sum())
+            for c in chosen:
+                r1 = r1_options[rng.integers(len(r1_options))]
+                triplets.append((name, r0, int(r1), names[owner[c]], int(index[c])))
+    return triplets
