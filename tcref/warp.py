@@ -100,6 +100,6 @@ def J_warp(p, K):
         ``(..., N, 2, 6)``.
     """
     J_p = camera.J_project(p, K)  # (..., N, 2, 3)
-    eye = torch.eye(3, dtype=p.dtype, device=p.device).expand(p.shape[:-1] + (3, 3))
-    J_point = torch.cat([eye, -se3.skew(p)], -1)  # (..., N, 3, 6)
-    return J_p @ J_point
+    # Row j of -J_p [p]x is p x (row j of J_p): cheaper than multiplying by [I | -[p]x].
+    J_rotation = torch.linalg.cross(p[..., None, :].expand_as(J_p), J_p, dim=-1)  # (..., N, 2, 3)
+    return torch.cat([J_p, J_rotation], -1)

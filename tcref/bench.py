@@ -1,0 +1,262 @@
+r"""``python -m tcref bench``: how fast a registration runs, as JSON.
+
+Each measurement is a function ``(args) -> dict`` listed in ``MEASUREMENTS``; ``main``
+runs them in order, prints each result and writes all of them to ``--out``
+(atomically). Adding a measurement is writing one such function and listing it.
+
+- ``registration``: median milliseconds per registration of :func:`tcref.align.align_pyramid`
+  (160×96, 16/12/8/4 iterations) for B = 1 and 8, C = 1 and 16, 1 and 2 threads, next
+  to :func:`straightforward_align_pyramid`, which rebuilds the Hessian from the
+  Jacobian every iteration, timed in the same run (interleaved), and their ratio.
+- ``registration_backward``: median milliseconds of a forward + backward pass of one
+  pyramid registration with respect to all features and saliency (the training cost).
+
+The inputs are :func:`analytic_scene`, a pair that is exactly consistent under the
+warp, so the timed work is that of a converging registration.
+"""
+
+import json
+import os
+import statistics
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from tcref import align, camera, se3, warp
+from tcref.robust import huber
+
+FAR = 1e6  # metres: the depth at which exact_reference draws pixels without depth
+
+
+def analytic_scene(batch=1, channels=1, height=96, width=160, T_q_r=None, dtype=torch.float64, seed=0):
+    r"""A query texture, a box-shaped room, and the reference that the warp makes of them.
+
+    The query features are multi-scale noise in [0, 1] (bicubic value noise, five
+    octaves from 2 to 32 pixels, as much fine detail as coarse). The reference camera
+    looks along a corridor 6 m wide with a floor 1.5 m below it and an end wall at 14 m;
+    :math:`D_r` is that depth. The reference features are **defined** by the warp
+    (:func:`exact_reference`, with the texture extending past the query), so ``T_q_r`` is
+    an exact, zero-cost minimum of Eq. (photometric-error).
+
+    Args:
+        batch, channels, height, width: sizes.
+        T_q_r: ``(batch, 4, 4)`` true pose; ``None`` for random ones (0.2 m, 2° scale).
+        dtype: float32 or float64.
+        seed: for the textures and the random poses.
+
+    Returns:
+        dict with ``F_r``, ``D_r``, ``K`` (``(batch, 3, 3)``, both cameras), ``F_q``,
+        ``T_q_r``.
+    """
+    generator = torch.Generator().manual_seed(seed)
+    margin = width // 2  # the texture extends past the query, so F_r is smooth everywhere
+    size = (height + 2 * margin, width + 2 * margin)
+    texture = torch.zeros(batch, channels, *size, dtype=torch.float64)
+    for octave in range(1, 6):  # cells of 2, 4, 8, 16, 32 pixels, equally strong
+        cells = 2 ** octave
+        noise = torch.rand(batch, channels, size[0] // cells + 2, size[1] // cells + 2,
+                           generator=generator, dtype=torch.float64)
+        smooth = F.interpolate(noise, scale_factor=cells, mode="bicubic", align_corners=False)
+        texture += smooth[..., :size[0], :size[1]]
+    low, high = texture.amin((2, 3), keepdim=True), texture.amax((2, 3), keepdim=True)
+    texture = (texture - low) / (high - low)  # (B, C, H + 2m, W + 2m) in [0, 1]
+
+    f = 0.75 * width
+    K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]],
+                     dtype=torch.float64).expand(batch, 3, 3).contiguous()
+    ray_x = ((torch.arange(width, dtype=torch.float64) - K[0, 0, 2]) / f).expand(height, width)  # x/z of the ray
+    ray_y = ((torch.arange(height, dtype=torch.float64) - K[0, 1, 2]) / f)[:, None].expand(height, width)
+    depth = torch.full((height, width), 14.0, dtype=torch.float64)  # the end wall, z = 14 m
+    for slope, distance in ((-ray_x, 3.0), (ray_x, 3.0), (ray_y, 1.5)):  # walls at x = -3, +3 m; floor y = 1.5 m
+        depth = torch.where(slope > 0, torch.minimum(depth, distance / slope), depth)
+    depth = depth.expand(batch, 1, height, width)  # (B, 1, H, W)
+
+    if T_q_r is None:
+        xi = torch.randn(batch, 6, generator=generator, dtype=torch.float64)
+        T_q_r = se3.exp(xi * torch.tensor([0.2, 0.2, 0.2, 0.035, 0.035, 0.035], dtype=torch.float64))
+    T_q_r = T_q_r.to(torch.float64)
+    F_r, D_r = exact_reference(texture, depth, K, K, T_q_r, margin)
+    F_q = texture[..., margin:margin + height, margin:margin + width]  # (B, C, H, W)
+    scene = dict(F_r=F_r, D_r=D_r, K=K, F_q=F_q, T_q_r=T_q_r)
+    return {name: x.to(dtype) for name, x in scene.items()}
+
+
+def exact_reference(query, D_r, K_r, K_q, T_q_r, margin=0):
+    r"""The reference that a query and a depth map imply: :math:`F_r(u) = F_q(u')`, exactly (bilinear).
+
+    Pixels whose :math:`u'` leaves the query get depth 0 (invalid). So that their
+    features are still a plausible image (a step to 0 there would put false edges in
+    :math:`\nabla F_r` next to valid pixels, and in every coarser level), ``query`` may
+    extend ``margin`` pixels past the query image on every side: a wider texture, or the
+    query padded with ``torch.nn.functional.pad(..., mode="replicate")``; and pixels
+    without depth (the sky) are drawn as if infinitely far (``FAR`` metres: they move with
+    the rotation only), and stay invalid.
+
+    Args:
+        query: ``(B, C, H + 2 margin, W + 2 margin)``.
+        D_r: ``(B, 1, H, W)`` reference depth (metres, 0 = invalid).
+        K_r, K_q: ``(B, 3, 3)`` intrinsics of the ``H × W`` images.
+        T_q_r: ``(B, 4, 4)`` the pose the pair is made with.
+        margin: pixels of ``query`` beyond the query image on each side.
+
+    Returns:
+        F_r ``(B, C, H, W)`` and the depth ``(B, 1, H, W)``, 0 where it was 0 or ``u'`` leaves the query.
+    """
+    uv, inside = warp.warp_coords(torch.where(D_r > 0, D_r, FAR), K_r, K_q, T_q_r)  # (B, H, W, 2), (B, 1, H, W)
+    return warp.sample(query, uv + margin), D_r * inside
+
+
+def straightforward_align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16,
+                          gamma=align.GAMMA):
+    r"""The same registration as :func:`tcref.align.align`, written plainly: the baseline.
+
+    Every iteration warps with ``tcref.warp.warp_coords`` (backprojecting again),
+    samples features and saliency separately, and **rebuilds the Hessian from the
+    Jacobian**, :math:`H = \sum_u w_u J_u^\top J_u`, ``(C, 6)`` per pixel, instead of
+    summing the precomputed blocks :math:`A_u`; the same solve and step limit. Same
+    iterates, up to rounding.
+    """
+    B, C, H, W = F_r.shape
+    T = torch.eye(4, dtype=F_r.dtype).expand(B, 4, 4) if T_init is None else T_init
+    S_r = torch.ones_like(F_r[:, :1]) if S_r is None else S_r
+    S_q = torch.ones_like(F_q[:, :1]) if S_q is None else S_q
+    J = align.reference_jacobian(F_r, D_r, K_r)  # (B, N, C, 6)
+    metric = align.step_metric(warp.J_warp(camera.backproject(D_r, K_r), K_r).permute(0, 2, 3, 1), D_r)  # (B, 6, 6)
+    max_step = align.MAX_STEP * max(H, W)  # pixels
+    iterates = []
+    for _ in range(iterations):
+        uv, valid = warp.warp_coords(D_r, K_r, K_q, T)  # (B, H, W, 2), (B, 1, H, W)
+        residual = warp.sample(F_q, uv) - F_r  # (B, C, H, W)
+        _, weight = huber(residual, gamma)  # (B, 1, H, W)
+        w = (S_r * warp.sample(S_q, uv) * weight * valid).reshape(B, H * W)  # (B, N)
+        r = residual.reshape(B, C, H * W).transpose(1, 2)  # (B, N, C)
+        Hessian = torch.einsum("bnci,bn,bncj->bij", J, w, J)  # (B, 6, 6)
+        g = torch.einsum("bnci,bn,bnc->bi", J, w, r)  # (B, 6)
+        T = T @ se3.exp(-align.limit_step(align.solve(Hessian, g), metric, max_step))
+        iterates.append(T)
+    return iterates
+
+
+def straightforward_align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None,
+                                  iterations=(16, 12, 8, 4), gamma=align.GAMMA):
+    """:func:`tcref.align.align_pyramid` with :func:`straightforward_align` at each level."""
+    levels = len(F_r)
+    S_r = [None] * levels if S_r is None else S_r
+    S_q = [None] * levels if S_q is None else S_q
+    depths = align.depth_pyramid(D_r, levels)
+    iterates = []
+    for level in reversed(range(levels)):
+        iterates += straightforward_align(F_r[level], S_r[level], depths[level], camera.scale_intrinsics(K_r, level),
+                                          F_q[level], S_q[level], camera.scale_intrinsics(K_q, level),
+                                          T_init=iterates[-1] if iterates else T_init,
+                                          iterations=iterations[levels - 1 - level], gamma=gamma)
+    return iterates
+
+
+# ---------------------------------------------------------------- measurements
+
+BATCHES = (1, 8)
+CHANNELS = (1, 16)
+
+
+def _pyramid_inputs(batch, channels, requires_grad=False):
+    """float32 pyramids of :func:`analytic_scene` at 160×96, unit saliency, as ``align_pyramid`` args."""
+    scene = analytic_scene(batch=batch, channels=channels, dtype=torch.float32, seed=1)
+    F_r, F_q = align.image_pyramid(scene["F_r"]), align.image_pyramid(scene["F_q"])
+    S_r = [torch.ones_like(f[:, :1]) for f in F_r]
+    S_q = [torch.ones_like(f[:, :1]) for f in F_q]
+    leaves = F_r + S_r + F_q + S_q
+    if requires_grad:
+        for x in leaves:
+            x.requires_grad_(True)
+    return (F_r, S_r, scene["D_r"], scene["K"], F_q, S_q, scene["K"]), leaves
+
+
+def _milliseconds(function):
+    start = time.perf_counter()
+    function()
+    return 1e3 * (time.perf_counter() - start)
+
+
+def measure_registration(args):
+    """ms per registration, ``align_pyramid`` vs ``straightforward_align_pyramid``, interleaved."""
+    rows = []
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for batch in BATCHES:
+            for channels in CHANNELS:
+                inputs, _ = _pyramid_inputs(batch, channels)
+                fast, plain = [], []
+                with torch.no_grad():
+                    align.align_pyramid(*inputs)  # warm-up
+                    straightforward_align_pyramid(*inputs)
+                    for repeat in range(args.repeats):
+                        fast.append(_milliseconds(lambda: align.align_pyramid(*inputs)))
+                        if repeat < args.baseline_repeats:
+                            plain.append(_milliseconds(lambda: straightforward_align_pyramid(*inputs)))
+                ms, ms_plain = statistics.median(fast) / batch, statistics.median(plain) / batch
+                rows.append(dict(threads=threads, batch=batch, channels=channels,
+                                 ms_per_registration=round(ms, 3),
+                                 straightforward_ms_per_registration=round(ms_plain, 3),
+                                 speedup=round(ms_plain / ms, 2)))
+                print(f"registration  threads={threads} B={batch} C={channels:2d}: {ms:7.2f} ms "
+                      f"(straightforward {ms_plain:7.2f} ms, {ms_plain / ms:.1f}x)", flush=True)
+    return rows
+
+
+def measure_registration_backward(args):
+    """ms per registration of a forward + backward pass (16 channels), the training cost."""
+    rows = []
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for batch in BATCHES:
+            inputs, leaves = _pyramid_inputs(batch, 16, requires_grad=True)
+
+            def forward_backward():
+                iterates = align.align_pyramid(*inputs)
+                torch.stack(iterates).sum().backward()
+
+            forward_backward()  # warm-up
+            forward, total = [], []
+            for _ in range(args.repeats):
+                forward.append(_milliseconds(lambda: align.align_pyramid(*inputs)))
+                total.append(_milliseconds(forward_backward))
+            ms_forward, ms_total = statistics.median(forward) / batch, statistics.median(total) / batch
+            rows.append(dict(threads=threads, batch=batch, channels=16,
+                             forward_ms_per_registration=round(ms_forward, 3),
+                             forward_backward_ms_per_registration=round(ms_total, 3)))
+            print(f"forward+backward threads={threads} B={batch} C=16: {ms_total:7.2f} ms "
+                  f"(forward with autograd {ms_forward:7.2f} ms)", flush=True)
+    return rows
+
+
+MEASUREMENTS = {  # name -> function(args) -> JSON-serialisable result; run in this order
+    "registration": measure_registration,
+    "registration_backward": measure_registration_backward,
+}
+
+
+def configure_parser(parser):
+    parser.add_argument("--out", type=Path, default=Path("bench.json"), help="JSON file to write")
+    parser.add_argument("--only", nargs="+", choices=list(MEASUREMENTS), help="run only these measurements")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch.set_num_threads values")
+    parser.add_argument("--repeats", type=int, default=15, help="timed runs per configuration (median)")
+    parser.add_argument("--baseline-repeats", type=int, default=5,
+                        help="timed runs of the straightforward baseline (it is slow)")
+
+
+def main(args):
+    if min(args.threads) < 1 or args.repeats < 1 or args.baseline_repeats < 1:
+        raise ValueError("--threads, --repeats and --baseline-repeats must be positive")
+    results = dict(torch=torch.__version__, cpu_count=os.cpu_count(), image_size=[160, 96],
+                   iterations=[16, 12, 8, 4], dtype="float32")
+    for name in args.only or MEASUREMENTS:
+        results[name] = MEASUREMENTS[name](args)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    temporary = args.out.with_name(args.out.name + ".tmp")
+    temporary.write_text(json.dumps(results, indent=2) + "\n")
+    os.replace(temporary, args.out)  # atomic: a reader never sees half a file
+    print(f"wrote {args.out}")
+    return 0
