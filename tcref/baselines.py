@@ -1,0 +1,197 @@
+r"""The relocalization methods of the benchmark, side by side on the same pairs.
+
+Every method answers the same question: given a reference frame ``r`` (RGB, SGM depth
+:math:`D_r`, :math:`K_r`) and a query frame ``q`` (RGB, :math:`K_q`), what is
+:math:`T_{q,r}`, the pose that maps reference-frame points into the query camera
+(``tcref.se3`` conventions)? Each is a function of batched tensors,
+``(rgb_r (B, 3, H, W), depth_r (B, 1, H, W), K_r (B, 3, 3), rgb_q, K_q) -> (T_q_r (B, 4, 4)
+float64, failed (B,) bool)``; ``failed`` marks pairs where the method gave up and
+answered the identity (counted in the benchmark, never dropped).
+
+- ``identity``: no motion, :math:`T_{q,r} = I` (the initialisation of every direct method).
+- ``orb_pnp``, ``sift_pnp``: OpenCV keypoints in both images, descriptor matching,
+  3D points from the reference keypoints and :math:`D_r`, then ``cv2.solvePnPRansac``
+  (3D in ``r`` to 2D in ``q`` gives :math:`T_{q,r}` directly). Detector settings for
+  160×96 images are in ``ORB`` and ``SIFT`` below.
+- ``intensity``: ``tcref.align.align_pyramid`` on grayscale images (raw intensity, no
+  saliency), the same solver, iterations and identity initialisation as the network;
+  each image's gain and bias are normalised first (:func:`standardize`).
+
+The detector, RANSAC and normalisation settings were chosen on 80 pairs of the
+*training* town (its triplets' ``(r0, q)``), never on the test pairs: a SIFT contrast
+threshold of 0.005 relocalized about twice as many of them within 0.25 m as OpenCV's
+default 0.04, and standardized intensities twice as many as raw ones.
+- ``ours_vo``, ``ours``: a trained ``tcref.net.FeatureSaliencyNet`` (accuracy loss
+  alone, or the full loss) gives features and saliency, then ``align_pyramid``
+  (:func:`network_pose`).
+"""
+
+import cv2
+import numpy as np
+import torch
+
+from tcref import align
+
+ITERATIONS = (16, 12, 8, 4)  # Gauss-Newton iterations per level, coarsest first (paper §4)
+GRAY = (0.299, 0.587, 0.114)  # ITU-R BT.601 luma weights of R, G, B
+# ORB at 160×96: OpenCV's defaults (31-pixel patch and border, 8 levels) would keep
+# only a 98×34-pixel band of the image and scales below 30 pixels; a 15-pixel patch,
+# 3 levels and a low FAST threshold (night images are dim) keep the whole image.
+ORB = dict(nfeatures=1000, scaleFactor=1.2, nlevels=3, edgeThreshold=15, patchSize=15, fastThreshold=12)
+# SIFT upsamples the image internally (octave -1), so it suits small images as is;
+# a lower contrast threshold (0.04 by default) keeps keypoints in dim and foggy images.
+SIFT = dict(nfeatures=1000, contrastThreshold=0.005)
+RATIO = 0.8  # Lowe's ratio test for SIFT's nearest neighbours (ORB: cross-checked matches)
+RANSAC = dict(reprojectionError=2.0, iterationsCount=1000, confidence=0.999)  # pixels at 160×96
+MIN_INLIERS = 10  # fewer PnP inliers than this counts as a failure (identity is answered)
+INTENSITY_SPREAD = 0.15  # std of the standardized intensity images (their mean is 0.5)
+
+
+def identity(rgb_r, depth_r, K_r, rgb_q, K_q):
+    """The no-motion baseline: :math:`T_{q,r} = I` for every pair; it never fails."""
+    B = rgb_r.shape[0]
+    return torch.eye(4, dtype=torch.float64).expand(B, 4, 4).clone(), torch.zeros(B, dtype=torch.bool)
+
+
+def _to_uint8_gray(rgb):
+    """``(3, H, W)`` float RGB in [0, 1] → ``(H, W)`` uint8 grayscale for OpenCV."""
+    gray = np.tensordot(np.asarray(GRAY), rgb.detach().cpu().double().numpy(), axes=1)
+    return np.clip(np.rint(gray * 255), 0, 255).astype(np.uint8)
+
+
+def _match(detector, gray_r, gray_q):
+    """Keypoint pixel coordinates ``(M, 2)`` in r and q of the accepted matches."""
+    keypoints_r, descriptors_r = detector.detectAndCompute(gray_r, None)
+    keypoints_q, descriptors_q = detector.detectAndCompute(gray_q, None)
+    if descriptors_r is None or descriptors_q is None or len(keypoints_r) < 2 or len(keypoints_q) < 2:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    if descriptors_r.dtype == np.uint8:  # binary (ORB): Hamming distance, mutual nearest neighbours
+        matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(descriptors_r, descriptors_q)
+    else:  # float (SIFT): L2 distance with the ratio test
+        pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(descriptors_r, descriptors_q, k=2)
+        matches = [p[0] for p in pairs if len(p) == 2 and p[0].distance < RATIO * p[1].distance]
+    uv_r = np.array([keypoints_r[m.queryIdx].pt for m in matches], dtype=np.float64).reshape(-1, 2)
+    uv_q = np.array([keypoints_q[m.trainIdx].pt for m in matches], dtype=np.float64).reshape(-1, 2)
+    return uv_r, uv_q
+
+
+def pnp_pose(rgb_r, depth_r, K_r, rgb_q, K_q, detector="orb"):
+    r"""One pair by keypoints + PnP-RANSAC with the reference depth.
+
+    Each matched reference keypoint :math:`u` (rounded to its pixel) with valid depth
+    becomes :math:`p = \pi^{-1}(u, D_r(u))`, a 3D point in the reference frame; its match
+    :math:`u'` in the query is its image, :math:`u' = \pi(K_q T_{q,r} p)`, which is the
+    problem ``cv2.solvePnPRansac`` solves (EPnP inside RANSAC, then Levenberg-Marquardt
+    on the inliers). ``cv2.setRNGSeed(0)`` makes RANSAC repeatable.
+
+    Args:
+        rgb_r, rgb_q: ``(3, H, W)`` in [0, 1]. depth_r: ``(1, H, W)`` metres, 0 = invalid.
+        K_r, K_q: ``(3, 3)``. detector: ``"orb"`` or ``"sift"``.
+
+    Returns:
+        ``T_q_r`` ``(4, 4)`` float64 numpy array, or ``None`` when there are fewer than
+        ``MIN_INLIERS`` inliers (or too few matches to try).
+    """
+    make = {"orb": lambda: cv2.ORB_create(**ORB), "sift": lambda: cv2.SIFT_create(**SIFT)}
+    if detector not in make:
+        raise ValueError(f"detector: expected 'orb' or 'sift', got {detector!r}")
+    uv_r, uv_q = _match(make[detector](), _to_uint8_gray(rgb_r), _to_uint8_gray(rgb_q))
+    depth = depth_r[0].detach().cpu().double().numpy()  # (H, W)
+    H, W = depth.shape
+    column, row = np.clip(np.rint(uv_r).astype(int).T, 0, [[W - 1], [H - 1]]) if len(uv_r) else ([], [])
+    d = depth[row, column] if len(uv_r) else np.zeros(0)
+    keep = d > 0
+    if keep.sum() < MIN_INLIERS:
+        return None
+    K_r = K_r.detach().cpu().double().numpy()
+    rays = np.linalg.solve(K_r, np.stack([uv_r[keep, 0], uv_r[keep, 1], np.ones(keep.sum())])).T  # (M, 3)
+    p_r = rays * d[keep, None]  # (M, 3) reference-frame points
+    cv2.setRNGSeed(0)
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(p_r, uv_q[keep], K_q.detach().cpu().double().numpy(), None,
+                                                 flags=cv2.SOLVEPNP_EPNP, **RANSAC)
+    if not ok or inliers is None or len(inliers) < MIN_INLIERS:
+        return None
+    inliers = inliers[:, 0]
+    rvec, tvec = cv2.solvePnPRefineLM(p_r[inliers], uv_q[keep][inliers], K_q.detach().cpu().double().numpy(),
+                                      None, rvec, tvec)
+    T_q_r = np.eye(4)
+    T_q_r[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T_q_r[:3, 3] = tvec[:, 0]
+    return T_q_r if np.isfinite(T_q_r).all() else None
+
+
+def _pnp_batch(detector):
+    def method(rgb_r, depth_r, K_r, rgb_q, K_q):
+        B = rgb_r.shape[0]
+        T_q_r, failed = identity(rgb_r, depth_r, K_r, rgb_q, K_q)
+        for b in range(B):
+            T = pnp_pose(rgb_r[b], depth_r[b], K_r[b], rgb_q[b], K_q[b], detector)
+            if T is None:
+                failed[b] = True
+            else:
+                T_q_r[b] = torch.from_numpy(T)
+        return T_q_r, failed
+    method.__doc__ = f"``pnp_pose(..., detector={detector!r})`` on each pair of a batch; identity where it fails."
+    return method
+
+
+orb_pnp = _pnp_batch("orb")
+sift_pnp = _pnp_batch("sift")
+
+
+def grayscale(rgb):
+    """``(B, 3, H, W)`` RGB → ``(B, 1, H, W)`` luma (``GRAY`` weights)."""
+    return (rgb * rgb.new_tensor(GRAY).view(1, 3, 1, 1)).sum(1, keepdim=True)
+
+
+def standardize(image):
+    r"""Per-image gain and bias normalisation: :math:`0.5 + 0.15\,(I - \mathrm{mean}\,I) / \mathrm{std}\,I`.
+
+    Exposure and light level differ between conditions (night images are dark); this maps
+    every image to the same mean (0.5) and spread (0.15, so that most values stay in
+    [0, 1], the range the solver's Huber threshold ``tcref.align.GAMMA`` is set for).
+    """
+    mean = image.mean((1, 2, 3), keepdim=True)
+    std = image.std(dim=(1, 2, 3), keepdim=True).clamp(min=1e-6)
+    return 0.5 + INTENSITY_SPREAD * (image - mean) / std
+
+
+@torch.no_grad()
+def intensity(rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
+    """Direct alignment of raw intensity: standardized grayscale pyramids (2×2 means), no saliency."""
+    F_r = align.image_pyramid(standardize(grayscale(rgb_r)), len(iterations))
+    F_q = align.image_pyramid(standardize(grayscale(rgb_q)), len(iterations))
+    T_q_r = align.align_pyramid(F_r, None, depth_r, K_r, F_q, None, K_q, iterations=iterations)[-1]
+    return T_q_r.double(), torch.zeros(rgb_r.shape[0], dtype=torch.bool)
+
+
+@torch.no_grad()
+def network_pose(net, rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
+    r"""The learned method: features and saliency of both images, then Eq. (photometric-error).
+
+    One forward pass for the ``2B`` images (``net`` in eval mode), ``align_pyramid`` with
+    identity initialisation.
+
+    Returns:
+        T_q_r: ``(B, 4, 4)`` float64. saliency_r, saliency_q: lists of 4 ``(B, 1, H_l, W_l)``.
+    """
+    B = rgb_r.shape[0]
+    features, saliency = net(torch.cat([rgb_r, rgb_q]).float())
+    F_r, F_q = [f[:B] for f in features], [f[B:] for f in features]
+    S_r, S_q = [s[:B] for s in saliency], [s[B:] for s in saliency]
+    T_q_r = align.align_pyramid(F_r, S_r, depth_r.float(), K_r.float(), F_q, S_q, K_q.float(),
+                                iterations=iterations)[-1]
+    return T_q_r.double(), S_r, S_q
+
+
+def network_method(net, iterations=ITERATIONS):
+    """:func:`network_pose` with ``net`` bound, as a method ``(...) -> (T_q_r, failed)``."""
+    def method(rgb_r, depth_r, K_r, rgb_q, K_q):
+        T_q_r, _, _ = network_pose(net, rgb_r, depth_r, K_r, rgb_q, K_q, iterations)
+        return T_q_r, torch.zeros(rgb_r.shape[0], dtype=torch.bool)
+    return method
+
+
+NAMES = {"identity": "Identity", "orb_pnp": "ORB + PnP", "sift_pnp": "SIFT + PnP",
+         "intensity": "Raw intensity", "ours_vo": "Ours (VO)", "ours": "Ours"}  # key -> label
+CLASSICAL = {"identity": identity, "orb_pnp": orb_pnp, "sift_pnp": sift_pnp, "intensity": intensity}

@@ -1,0 +1,74 @@
+"""``python -m tcref demo``: the main job, with no arguments.
+
+Relocalizes the bundled test pairs (``data_small/``) with every method of
+``tcref.baselines`` and the two bundled checkpoints (``data_small/models/ours.pt``,
+``ours_vo.pt``), prints the accuracy table, the relative pose error and the relative
+saliency of cars and people, and writes ``results.json`` and the plots to
+``./demo_out/``. It is ``python -m tcref evaluate`` on the bundled data with a
+budget of pairs and triplets (``PAIRS``, ``TRIPLETS``, spread evenly over the test set)
+that keeps it under a minute on 2 CPU cores; ``evaluate`` runs them all.
+"""
+
+import time
+from pathlib import Path
+
+import torch
+
+from tcref import evaluate
+
+PAIRS = 80  # test pairs the demo evaluates, spread evenly over the 240 (None: all of them)
+TRIPLETS = 80  # test triplets for the relative pose error (the same spread: their (r0, q) are the pairs)
+THREADS = 1  # torch threads: the tensors are small; on a busy 2-core machine 2 threads ran 5x slower
+OUT = "demo_out"  # the folder the demo writes, relative to the working directory (git-ignored)
+
+
+def bundled_root():
+    """``data_small/`` in the working directory if it has one, else the one beside the package."""
+    here = Path("data_small")
+    if (here / "manifest.json").is_file():
+        return here
+    beside = Path(__file__).resolve().parent.parent / "data_small"
+    return beside if (beside / "manifest.json").is_file() else here
+
+
+def configure_parser(parser):
+    parser.add_argument("--out", default=OUT, help="folder for results.json and the plots (default: %(default)s)")
+    parser.add_argument("--max-pairs", type=int, default=PAIRS, help="test pairs (default: %(default)s)")
+    parser.add_argument("--max-triplets", type=int, default=TRIPLETS, help="test triplets (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=THREADS, help="torch CPU threads (default: %(default)s)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def main(args):
+    start = time.perf_counter()
+    evaluate.use_file_backend()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    root = bundled_root()
+    if not (root / "manifest.json").is_file():
+        raise FileNotFoundError(f"{root / 'manifest.json'}: the bundled dataset is missing; run the demo from "
+                                f"the repository root, or rebuild it with python -m tcref make-data --out data_small")
+    networks = evaluate.load_networks([root / "models" / "ours.pt", root / "models" / "ours_vo.pt"])
+    results = evaluate.run_benchmark(root, networks, max_pairs=args.max_pairs, max_triplets=args.max_triplets,
+                                     progress=not args.quiet)
+    print(f"\nRelocalization of {results['pairs']} of the {results['test_pairs']} test pairs of {root} "
+          f"(python -m tcref evaluate runs them all), from the identity:")
+    print(evaluate.format_table(results))
+    print(f"\nPairs with a night frame ({results['night']['identity']['n']}):")
+    print(evaluate.format_table(results, "night"))
+    failures = {m: n for m, n in results["failures"].items() if n}
+    if failures:
+        print("\nPnP failures (identity answered): " + ", ".join(f"{m} {n}" for m, n in failures.items()))
+    if results["triplets"]:
+        rpe = results["relative_pose_error"]["methods"]
+        print(f"\nMedian relative pose error over {results['triplets']} test triplets (no ground truth): "
+              + ", ".join(f"{m} {v['median_m']:.3f} m" for m, v in rpe.items()))
+    saliency = results.get("relative_saliency", {})
+    for name in ("car", "person"):
+        if name in saliency:
+            print(f"Relative saliency of '{name}' ({results['relative_saliency_method']}), levels 0-3: "
+                  + ", ".join(f"{v:.2f}" for v in saliency[name]))
+    paths = evaluate.write_outputs(results, args.out)
+    print(f"\nwrote {len(paths)} files to {Path(args.out)}/ ({', '.join(p.name for p in paths)}) "
+          f"in {time.perf_counter() - start:.0f} s")
+    return 0

@@ -1,0 +1,484 @@
+r"""The relocalization benchmark: pose errors, accuracy curves, relative pose error, relative saliency.
+
+Conventions: poses as ``tcref.se3`` (``T_q_r`` maps reference-frame points into the
+query camera); errors in metres and degrees.
+
+- **Pose error** of an estimate :math:`\hat T_{q,r}` against the truth :math:`T_{q,r}`:
+  :math:`E = \hat T_{q,r} T_{q,r}^{-1}` (maps the true query camera frame to the
+  estimated one); the translation error :math:`\lVert t(E) \rVert` is the distance
+  between the estimated and the true query camera centres, the rotation error the
+  angle of :math:`R(E)`.
+- **Cumulative relocalization accuracy** (paper Fig. translation-error-plot): the
+  fraction of pairs whose translation error is at most :math:`x`, for
+  :math:`x \in [0, 1]` m; success rates at 0.1, 0.25, 0.5 m; and its area under the
+  curve on [0, 1 m], :math:`\mathrm{AUC} = \int_0^1 P(e \le x)\,dx = \mathrm{mean}(1 - \min(e, 1))`.
+- **Relative pose error**, paper Eq. (relative-pose-error), which needs no ground truth:
+  :math:`E = \lVert t(\hat T_{r_0,r_1} (T^*_{q,r_1})^{-1} T^*_{q,r_0}) \rVert`, the
+  translation of the loop r0 → q → r1 → r0 closed with the references' relative
+  pose (visual odometry), with its median per (query condition, reference condition).
+- **Relative saliency weight** (paper Fig. relative-saliency-plot): for an image, a
+  class :math:`c` and a pyramid level :math:`l`, its share of the saliency weight over
+  its share of the pixels, :math:`\frac{\sum_{u \in c} S^l(u) / \sum_u S^l(u)}{|c| / N}`
+  (1: as a uniform weighting; below 1: the class is ignored). **Labels at level l**:
+  a coarse pixel covers a :math:`2^l \times 2^l` block of the label image, so it
+  counts towards each class in proportion to the fraction of its block with that
+  class (a 2^l × 2^l average of the one-hot labels), with no majority vote and no
+  class lost to sub-sampling. The paper does not say which images count for a class;
+  here, those where it covers at least ``MIN_CLASS_SHARE`` of the image. Mean and
+  standard deviation over those images.
+
+``results.json`` (``python -m tcref evaluate``; ``n`` pairs per row):
+
+- ``methods``, ``night`` (pairs with a night frame), ``by_condition`` ({"sunny/night": ...}):
+  per method ``success@0.1``, ``success@0.25``, ``success@0.5``, ``median_t_m``,
+  ``median_r_deg``, ``auc@1m``, ``n``; ``failures``: pairs where PnP gave up;
+- ``relative_pose_error``: ``conditions``, and per method ``median_m`` and ``matrix``
+  (rows: query condition, columns: reference condition, ``None`` where empty);
+- ``relative_saliency`` {class: [L0, L1, L2, L3] means} and ``relative_saliency_std`` of
+  ``relative_saliency_method`` (Ours), ``relative_saliency_by_method`` for every network;
+- ``per_pair`` and ``per_triplet``: the errors of every pair and triplet, for the plots.
+"""
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from tcref import baselines, se3
+from tcref.net import FeatureSaliencyNet
+
+THRESHOLDS = (0.1, 0.25, 0.5)  # metres: success rates
+CURVE_MAX = 1.0  # metres: the accuracy curve and its AUC span [0, CURVE_MAX]
+MIN_CLASS_SHARE = 0.01  # a class counts in an image's relative saliency above 1% of its pixels
+CLASSES = {"car": 26, "person": 24, "road": 7, "building": 11, "road_marking": 6, "vegetation": 21,
+           "sidewalk": 8, "pole": 17, "sky": 23}  # name -> Cityscapes id (paper's six first)
+CONDITIONS = ("sunny", "overcast", "dusk", "night", "rain", "snow")  # display order
+
+
+def pose_errors(T_q_r_estimate, T_q_r_true):
+    """Translation (m) and rotation (deg) errors of estimated poses.
+
+    Args:
+        T_q_r_estimate, T_q_r_true: ``(..., 4, 4)``.
+
+    Returns:
+        translation_error ``(...)`` metres, rotation_error ``(...)`` degrees.
+    """
+    E = T_q_r_estimate.double() @ se3.inv(T_q_r_true.double())  # (..., 4, 4): true q -> estimated q
+    return E[..., :3, 3].norm(dim=-1), torch.rad2deg(se3.so3_log(E[..., :3, :3]).norm(dim=-1))
+
+
+def cumulative_accuracy(errors, thresholds):
+    """Fraction of ``errors`` ``(N,)`` at most each threshold ``(T,)`` → ``(T,)``."""
+    errors, thresholds = torch.as_tensor(errors, dtype=torch.float64), torch.as_tensor(thresholds, dtype=torch.float64)
+    return (errors[None, :] <= thresholds[:, None]).double().mean(1)
+
+
+def area_under_curve(errors, max_error=CURVE_MAX):
+    r""":math:`\frac{1}{x_{max}}\int_0^{x_{max}} P(e \le x)\,dx = \mathrm{mean}(1 - \min(e, x_{max}) / x_{max})`."""
+    errors = torch.as_tensor(errors, dtype=torch.float64)
+    return (1 - errors.clamp(max=max_error) / max_error).mean()
+
+
+def summarize(translation_error, rotation_error):
+    """The table row of one method on some pairs: success rates, medians, AUC, count."""
+    t, r = torch.as_tensor(translation_error, dtype=torch.float64), torch.as_tensor(rotation_error, dtype=torch.float64)
+    if t.numel() == 0:
+        return {f"success@{x}": None for x in THRESHOLDS} | {"median_t_m": None, "median_r_deg": None,
+                                                              "auc@1m": None, "n": 0}
+    success = cumulative_accuracy(t, THRESHOLDS)
+    return {**{f"success@{x}": round(s.item(), 4) for x, s in zip(THRESHOLDS, success)},
+            "median_t_m": round(float(np.median(t.numpy())), 4), "median_r_deg": round(float(np.median(r.numpy())), 4),
+            "auc@1m": round(area_under_curve(t).item(), 4), "n": t.numel()}
+
+
+def relative_pose_error(T_r0_r1, T_q_r1, T_q_r0):
+    r"""Paper Eq. (relative-pose-error): :math:`\lVert t(\hat T_{r_0,r_1} (T^*_{q,r_1})^{-1} T^*_{q,r_0}) \rVert`.
+
+    Args:
+        T_r0_r1: ``(..., 4, 4)`` the references' relative pose (odometry).
+        T_q_r1, T_q_r0: ``(..., 4, 4)`` the two independent registrations of the query.
+
+    Returns:
+        ``(...)`` metres; 0 for a consistent triplet.
+    """
+    loop = T_r0_r1.double() @ se3.inv(T_q_r1.double()) @ T_q_r0.double()  # (..., 4, 4) r0 -> r0
+    return loop[..., :3, 3].norm(dim=-1)
+
+
+def median_matrix(values, rows, columns, labels):
+    """Median of ``values`` per (row label, column label): ``len(labels)²`` nested lists, ``None`` if empty."""
+    values = np.asarray(values, dtype=np.float64)
+    rows, columns = np.asarray(rows), np.asarray(columns)
+    return [[(round(float(np.median(values[(rows == a) & (columns == b)])), 4)
+              if ((rows == a) & (columns == b)).any() else None) for b in labels] for a in labels]
+
+
+def relative_saliency(saliency, labels, class_ids, min_share=MIN_CLASS_SHARE):
+    r"""Relative saliency weight of each class at each level, per image (module docstring).
+
+    Args:
+        saliency: list of ``L`` maps ``(B, 1, H / 2^l, W / 2^l)``, ``[0]`` finest.
+        labels: ``(B, H, W)`` integer class ids at full resolution.
+        class_ids: sequence of ``K`` class ids.
+        min_share: a class covering less of an image than this gets NaN there.
+
+    Returns:
+        ``(B, K, L)`` float64; NaN where the class is (nearly) absent or the map is all 0.
+    """
+    ids = torch.as_tensor(list(class_ids), device=labels.device)
+    onehot = (labels[:, None] == ids[None, :, None, None]).double()  # (B, K, H, W)
+    share = onehot.mean((2, 3))  # (B, K) pixel share at full resolution
+    out = []
+    for level, S in enumerate(saliency):
+        S = S.double()
+        size = (labels.shape[-2] >> level, labels.shape[-1] >> level)
+        if S.shape[-2:] != size:
+            raise ValueError(f"saliency[{level}]: expected size {size} (labels halved {level} times), "
+                             f"got {tuple(S.shape[-2:])}")
+        fraction = F.avg_pool2d(onehot, 2 ** level) if level else onehot  # (B, K, H_l, W_l)
+        weight_share = (fraction * S).sum((2, 3)) / S.sum((2, 3))  # (B, K)
+        out.append(weight_share / fraction.mean((2, 3)))
+    ratio = torch.stack(out, -1)  # (B, K, L)
+    return torch.where((share >= min_share)[..., None] & torch.isfinite(ratio), ratio, math.nan)
+
+
+def summarize_saliency(ratios, names):
+    """Mean and (population) std over images of :func:`relative_saliency` ``(N, K, L)`` → dicts name -> [L]."""
+    ratios = ratios.numpy()
+    present = np.isfinite(ratios)
+    mean, std = {}, {}
+    for k, name in enumerate(names):
+        if present[:, k, 0].any():
+            mean[name] = [round(float(np.nanmean(ratios[:, k, l])), 4) for l in range(ratios.shape[2])]
+            std[name] = [round(float(np.nanstd(ratios[:, k, l])), 4) for l in range(ratios.shape[2])]
+    return mean, std, {name: int(present[:, k, 0].sum()) for k, name in enumerate(names) if name in mean}
+
+
+KEYFRAME_LEVEL = 3  # the coarsest level, where the registration's basin is decided
+
+
+def keyframe_score(saliency, level=KEYFRAME_LEVEL):
+    r"""Saliency-based keyframe score (paper §6, future work): :math:`\mathrm{mean}_u S^l(u)` per image.
+
+    The saliency maps depend on one image only, so they can judge a frame before it is
+    ever registered: a frame whose saliency is low everywhere (dominated by what the
+    network learned to ignore, e.g. cars and people) lends a registration little weight
+    and is a poor map keyframe.
+
+    Args:
+        saliency: list of ``(B, 1, H_l, W_l)`` maps, ``[0]`` finest.
+        level: which level to score.
+
+    Returns:
+        ``(B,)`` in [0, 1].
+    """
+    return saliency[level].double().mean((1, 2, 3))
+
+
+def class_share(labels, class_ids):
+    """Fraction of each image's pixels whose label is one of ``class_ids``: ``(B, H, W)`` → ``(B,)``."""
+    return torch.isin(labels, torch.as_tensor(list(class_ids), device=labels.device)).double().mean((1, 2))
+
+
+def condition_order(conditions):
+    """Conditions in display order: ``CONDITIONS`` first, any other alphabetically."""
+    conditions = set(conditions)
+    return [c for c in CONDITIONS if c in conditions] + sorted(conditions - set(CONDITIONS))
+
+
+def condition_pair(condition_r, condition_q, order):
+    """The unordered key of a pair's conditions, e.g. ``"sunny/night"`` (display order)."""
+    a, b = sorted([condition_r, condition_q], key=order.index)
+    return f"{a}/{b}"
+
+
+def write_atomically(path, write):
+    """Call ``write(tmp_path)``, then rename ``tmp_path`` over ``path``; returns ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def write_json(path, obj):
+    """``obj`` as indented JSON at ``path``, atomically."""
+    return write_atomically(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1) + "\n"))
+
+
+
+# ---------------------------------------------------------------- the benchmark
+
+
+def load_networks(paths):
+    """Trained networks by method name (``"ours"``: full loss, ``"ours_vo"``: accuracy loss alone).
+
+    The name comes from the training recipe stored in the checkpoint.
+
+    Raises:
+        FileNotFoundError: a path does not exist (the message says how to make it).
+        ValueError: not a tcref checkpoint, or two checkpoints of the same kind.
+    """
+    networks = {}
+    for path in map(Path, paths):
+        if not path.is_file():
+            loss = "vo" if "vo" in path.stem else "full"
+            raise FileNotFoundError(f"{path}: no such checkpoint; train one with python -m tcref train "
+                                    f"--loss {loss} --out {path} (or pass --checkpoint with other files)")
+        net = FeatureSaliencyNet.load(path)
+        recipe = torch.load(path, map_location="cpu", weights_only=True).get("train", {}).get("recipe", {})
+        if recipe.get("loss") not in ("full", "vo"):
+            raise ValueError(f"{path}: the checkpoint does not record its training loss (full or vo)")
+        name = {"full": "ours", "vo": "ours_vo"}[recipe["loss"]]
+        if name in networks:
+            raise ValueError(f"{path}: a second checkpoint trained with --loss {recipe['loss']}")
+        networks[name] = net
+    return networks
+
+
+def _collate(frames):
+    """Stack the fields the methods read from a list of frame dicts."""
+    return {field: torch.stack([torch.as_tensor(frame[field]) for frame in frames])
+            for field in ("rgb", "depth", "K", "labels", "T_w_c")}
+
+
+def _frame_key(sequence, frame):
+    """A frame's identity: its sequence and its (unique) camera position, in mm."""
+    position = np.asarray(frame["T_w_c"], dtype=np.float64)[:3, 3]
+    return (sequence,) + tuple(np.round(position * 1000).astype(int).tolist())
+
+
+def _register(methods, networks, r, q):
+    """``{name: (T_q_r (B, 4, 4), failed (B,), saliency_r, saliency_q)}`` of every method on a batch."""
+    out = {}
+    for name in methods:
+        if name in networks:
+            T, S_r, S_q = baselines.network_pose(networks[name], r["rgb"], r["depth"], r["K"], q["rgb"], q["K"])
+            out[name] = (T, torch.zeros(len(T), dtype=torch.bool), S_r, S_q)
+        else:
+            out[name] = baselines.CLASSICAL[name](r["rgb"], r["depth"], r["K"], q["rgb"], q["K"]) + (None, None)
+    return out
+
+
+def evenly_spaced(count, limit):
+    """``limit`` indices spread evenly over ``range(count)`` (all of them if ``limit`` is None or larger)."""
+    if limit is None or limit >= count:
+        return list(range(count))
+    return sorted(set(np.linspace(0, count - 1, limit).round().astype(int).tolist()))
+
+
+def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=None, batch_size=16, progress=True):
+    """Relocalize the test pairs (and register the test triplets) of ``root`` with every method.
+
+    Args:
+        root: dataset folder (``manifest.json`` inside).
+        networks: ``{"ours": net, "ours_vo": net}`` (any subset), see :func:`load_networks`.
+        methods: method names to run, default every classical one and every network.
+        max_pairs, max_triplets: evaluate this many, spread evenly over the test set
+            (``None``: all; 0 triplets: no relative pose error).
+        batch_size: pairs per batch of the direct methods.
+        progress: show a tqdm bar.
+
+    Returns:
+        the ``results.json`` dict (module docstring).
+    """
+    from tcref.data import PairDataset, TripletDataset  # here: the metrics above need no dataset
+
+    root = Path(root)
+    if not (root / "manifest.json").is_file():
+        raise FileNotFoundError(f"{root / 'manifest.json'}: no dataset there; make one with "
+                                f"python -m tcref make-data --out {root}")
+    classical = baselines.CLASSICAL
+    methods = [m for m in baselines.NAMES if m in classical or m in networks] if methods is None else list(methods)
+    unknown = [m for m in methods if m not in classical and m not in networks]
+    if unknown:
+        raise ValueError(f"methods: {unknown[0]!r} is neither one of {sorted(classical)} nor a loaded checkpoint")
+    if not methods:
+        raise ValueError("methods: expected at least one method")
+    pairs, triplets = PairDataset(root, "test"), TripletDataset(root, "test")
+    pair_ids, triplet_ids = evenly_spaced(len(pairs), max_pairs), evenly_spaced(len(triplets), max_triplets)
+    if not pair_ids:
+        raise ValueError(f"{root}: no test pairs to evaluate ({len(pairs)} in the dataset, --max-pairs "
+                         f"{max_pairs}); python -m tcref make-data --size bundled makes 240")
+    bar = tqdm(total=len(pair_ids) + len(triplet_ids), unit="pair", disable=not progress, desc="relocalizing")
+
+    errors = {m: {"t_m": [], "r_deg": [], "failed": []} for m in methods}
+    conditions_r, conditions_q, saliency = [], [], {m: {} for m in methods if m in networks}
+    done = {m: {} for m in methods}  # (frame key r, frame key q) -> T_q_r of every registration made
+    for start in range(0, len(pair_ids), batch_size):
+        items = [pairs[i] for i in pair_ids[start:start + batch_size]]
+        r, q = _collate([item["r"] for item in items]), _collate([item["q"] for item in items])
+        keys = [(_frame_key(item["sequence_r"], item["r"]), _frame_key(item["sequence_q"], item["q"]))
+                for item in items]
+        T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
+        for name, (T, failed, S_r, S_q) in _register(methods, networks, r, q).items():
+            done[name].update(zip(keys, T))
+            t, rot = pose_errors(T, T_true)
+            errors[name]["t_m"] += t.tolist()
+            errors[name]["r_deg"] += rot.tolist()
+            errors[name]["failed"] += failed.tolist()
+            if S_r is not None:  # relative saliency of each distinct frame, once
+                for frames, S, side in ((r, S_r, "r"), (q, S_q, "q")):
+                    ratios = relative_saliency(S, frames["labels"], CLASSES.values())
+                    for b, item in enumerate(items):
+                        saliency[name].setdefault(_frame_key(item[f"sequence_{side}"], item[side]), ratios[b])
+        conditions_r += [item["condition_r"] for item in items]
+        conditions_q += [item["condition_q"] for item in items]
+        bar.update(len(items))
+
+    # A test triplet's (r0, q) is usually a test pair: only registrations not made yet are run.
+    loop, loop_truth = {m: [] for m in methods}, {m: [] for m in methods}  # E, and e_t of T*_q_r0
+    triplet_conditions_r, triplet_conditions_q = [], []
+    for start in range(0, len(triplet_ids), batch_size):
+        items = [triplets[i] for i in triplet_ids[start:start + batch_size]]
+        keys, wanted = [], {}  # per item (key r0, key r1); registrations to run, key -> (r, q)
+        for item in items:
+            key_q = _frame_key(item["sequence_q"], item["q"])
+            keys.append([(_frame_key(item["sequence_r"], item[side]), key_q) for side in ("r0", "r1")])
+            for side, key in zip(("r0", "r1"), keys[-1]):
+                if key not in done[methods[0]]:
+                    wanted[key] = (item[side], item["q"])
+        if wanted:
+            r, q = _collate([f[0] for f in wanted.values()]), _collate([f[1] for f in wanted.values()])
+            for name, (T, _, _, _) in _register(methods, networks, r, q).items():
+                done[name].update(zip(wanted, T))
+        T_r0_r1 = torch.stack([torch.as_tensor(item["T_r0_r1"], dtype=torch.float64) for item in items])
+        T_q_r0 = torch.stack([torch.as_tensor(item["T_q_r0"], dtype=torch.float64) for item in items])
+        for name in methods:
+            T_q_r0_estimate = torch.stack([done[name][k[0]] for k in keys])
+            T_q_r1_estimate = torch.stack([done[name][k[1]] for k in keys])
+            loop[name] += relative_pose_error(T_r0_r1, T_q_r1_estimate, T_q_r0_estimate).tolist()
+            loop_truth[name] += pose_errors(T_q_r0_estimate, T_q_r0)[0].tolist()
+        triplet_conditions_r += [item["condition_r"] for item in items]
+        triplet_conditions_q += [item["condition_q"] for item in items]
+        bar.update(len(items))
+    bar.close()
+    results = _results(root, methods, errors, conditions_r, conditions_q, saliency,
+                       loop, loop_truth, triplet_conditions_r, triplet_conditions_q)
+    return {"test_pairs": len(pairs), "test_triplets": len(triplets), **results}
+
+
+def _results(root, methods, errors, conditions_r, conditions_q, saliency, loop, loop_truth, loop_r, loop_q):
+    """Assemble the ``results.json`` dict from the per-pair and per-triplet numbers."""
+    order = condition_order(conditions_r + conditions_q + loop_r + loop_q)
+    keys = [condition_pair(a, b, order) for a, b in zip(conditions_r, conditions_q)]
+    night = np.array(["night" in (a, b) for a, b in zip(conditions_r, conditions_q)], dtype=bool)
+    table = {m: np.array([errors[m]["t_m"], errors[m]["r_deg"]]) for m in methods}  # (2, N)
+    by_condition = {}
+    for key in sorted(set(keys), key=lambda k: [order.index(c) for c in k.split("/")]):
+        mask = np.array([k == key for k in keys])
+        by_condition[key] = {m: summarize(*table[m][:, mask]) for m in methods}
+    results = {
+        "data": str(root), "pairs": len(keys), "triplets": len(loop_r),
+        "methods": {m: summarize(*table[m]) for m in methods},
+        "night": {m: summarize(*table[m][:, night]) for m in methods},
+        "failures": {m: int(sum(errors[m]["failed"])) for m in methods},
+        "by_condition": by_condition,
+        "relative_pose_error": {"conditions": order, "rows": "query condition", "columns": "reference condition",
+                                "methods": {m: {"median_m": round(float(np.median(loop[m])), 4) if loop[m] else None,
+                                                "matrix": median_matrix(loop[m], loop_q, loop_r, order)}
+                                            for m in methods}},
+        "per_pair": {"condition_r": conditions_r, "condition_q": conditions_q,
+                     "t_m": {m: [round(x, 5) for x in errors[m]["t_m"]] for m in methods},
+                     "r_deg": {m: [round(x, 4) for x in errors[m]["r_deg"]] for m in methods}},
+        "per_triplet": {"condition_r": loop_r, "condition_q": loop_q,
+                        "relative_pose_error_m": {m: [round(x, 5) for x in loop[m]] for m in methods},
+                        "t_m_q_r0": {m: [round(x, 5) for x in loop_truth[m]] for m in methods}},
+    }
+    by_method = {}
+    for m, frames in saliency.items():
+        mean, std, images = summarize_saliency(torch.stack(list(frames.values())), list(CLASSES))
+        by_method[m] = {"mean": mean, "std": std, "images": images, "levels": [0, 1, 2, 3]}
+    if by_method:
+        main_method = "ours" if "ours" in by_method else next(iter(by_method))
+        results["relative_saliency"] = by_method[main_method]["mean"]
+        results["relative_saliency_std"] = by_method[main_method]["std"]
+        results["relative_saliency_method"] = main_method
+        results["relative_saliency_by_method"] = by_method
+    return results
+
+
+def format_table(results, subset="methods"):
+    """The accuracy table of ``results[subset]`` as aligned text (one row per method)."""
+    header = (f"{'method':<14}{'<0.1 m':>8}{'<0.25 m':>9}{'<0.5 m':>8}{'median t':>10}{'median R':>10}"
+              f"{'AUC@1m':>8}{'n':>5}")
+    lines = [header, "-" * len(header)]
+    for m, row in results[subset].items():
+        if row["n"] == 0:
+            continue
+        lines.append(f"{baselines.NAMES.get(m, m):<14}{row['success@0.1']:>8.1%}{row['success@0.25']:>9.1%}"
+                     f"{row['success@0.5']:>8.1%}{row['median_t_m']:>8.3f} m{row['median_r_deg']:>8.2f}°"
+                     f"{row['auc@1m']:>8.3f}{row['n']:>5}")
+    return "\n".join(lines)
+
+
+def write_outputs(results, out):
+    """``results.json`` and the plots of ``tcref.viz`` in folder ``out``, each written atomically.
+
+    Returns:
+        list of the paths written.
+    """
+    from tcref import viz  # here: matplotlib only when plotting
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [write_json(out / "results.json", results)]
+    for name, figure in viz.benchmark_figures(results).items():
+        paths.append(write_atomically(out / f"{name}.png", lambda tmp: figure.savefig(tmp, format="png", dpi=110)))
+        viz.close(figure)
+    return paths
+
+
+DEFAULT_CHECKPOINTS = ("data_small/models/ours.pt", "data_small/models/ours_vo.pt")
+
+
+def configure_parser(parser):
+    parser.add_argument("--data", default="data_small", help="dataset folder (default: %(default)s); "
+                        "also a town made with python -m tcref make-data --seed N --out DIR")
+    parser.add_argument("--checkpoint", nargs="*", default=list(DEFAULT_CHECKPOINTS), metavar="PATH",
+                        help="trained networks (default: " + " ".join(DEFAULT_CHECKPOINTS) + "); give the "
+                             "flag alone for the classical methods only")
+    parser.add_argument("--out", help="folder for results.json and the plots (default: DATA/results)")
+    parser.add_argument("--methods", help="comma-separated subset of identity,orb_pnp,sift_pnp,intensity,ours_vo,ours")
+    parser.add_argument("--max-pairs", type=int, help="evaluate this many test pairs, evenly spread (default: all)")
+    parser.add_argument("--max-triplets", type=int, help="test triplets for the relative pose error (default: all)")
+    parser.add_argument("--batch-size", type=int, default=16, help="pairs per batch (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: %(default)s; the "
+                        "tensors are small, and more threads ran slower on a busy 2-core machine)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def use_file_backend():
+    """Plot to files only (matplotlib's Agg backend): the command line never opens a window."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+
+def main(args):
+    use_file_backend()
+    if args.threads < 1:
+        raise ValueError(f"--threads: expected >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+    for name in ("max_pairs", "max_triplets"):
+        if getattr(args, name) is not None and getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')}: expected a count >= 0, got {getattr(args, name)}")
+    if args.batch_size < 1:
+        raise ValueError(f"--batch-size: expected >= 1, got {args.batch_size}")
+    if not (Path(args.data) / "manifest.json").is_file():
+        raise FileNotFoundError(f"{Path(args.data) / 'manifest.json'}: no dataset there; make one with "
+                                f"python -m tcref make-data --out {args.data}")
+    networks = load_networks(args.checkpoint)
+    methods = args.methods.split(",") if args.methods else None
+    results = run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets,
+                            args.batch_size, progress=not args.quiet)
+    print(format_table(results))
+    paths = write_outputs(results, args.out or Path(args.data) / "results")
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0

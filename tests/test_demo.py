@@ -1,0 +1,32 @@
+"""python -m tcref demo: a smoke test on a few bundled pairs, and its errors."""
+
+import json
+
+from tcref import __main__ as cli
+from tcref import demo
+
+
+def test_demo_on_a_few_bundled_pairs(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "--out", str(out), "--max-pairs", "3", "--max-triplets", "1", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    for label in ("Identity", "ORB + PnP", "SIFT + PnP", "Raw intensity", "Ours (VO)", "Ours"):
+        assert label in printed
+    results = json.loads((out / "results.json").read_text())
+    assert results["pairs"] == 3 and results["triplets"] == 1
+    assert list(results["methods"]) == ["identity", "orb_pnp", "sift_pnp", "intensity", "ours_vo", "ours"]
+    assert (out / "cumulative_accuracy.png").stat().st_size > 10_000
+
+
+def test_demo_names_the_missing_checkpoint(tmp_path, monkeypatch, capsys):
+    (tmp_path / "manifest.json").write_text("{}")
+    monkeypatch.setattr(demo, "bundled_root", lambda: tmp_path)
+    assert cli.main(["demo", "--out", str(tmp_path / "out")]) == 2
+    error = capsys.readouterr().err
+    assert "models/ours.pt: no such checkpoint" in error and "python -m tcref train --loss full" in error
+
+
+def test_demo_without_the_bundled_data(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(demo, "bundled_root", lambda: tmp_path / "data_small")
+    assert cli.main(["demo"]) == 2
+    assert "the bundled dataset is missing" in capsys.readouterr().err

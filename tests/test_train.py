@@ -1,0 +1,196 @@
+"""tcref.train: steps that reduce the loss, skipped bad steps, resume, no ground truth, DDP.
+
+Most tests train a narrow network on synthetic triplets (a textured plane seen from
+cameras moved sideways, 32×48 pixels, few iterations), so that they take seconds; the
+loss-reduction test uses two triplets of data_small; the bundled checkpoints are trained
+by the documented command on data_small.
+"""
+
+import argparse
+import csv
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import torch
+from torch.utils.data import default_collate
+
+from tcref import se3, train, warp
+from tcref.net import FeatureSaliencyNet
+
+DATA = Path(__file__).resolve().parents[1] / "data_small"
+WIDTHS = (4, 4, 8, 8, 8)
+ITERATIONS = (3, 3, 2, 2)
+H, W = 32, 48
+
+
+def plane_frame(texture, T_r0_c, K, depth=4.0):
+    """The view of a fronto-parallel textured plane (depth ``depth`` in frame r0) from ``T_r0_c``."""
+    D = torch.full((1, 1, H, W), depth)
+    uv, _ = warp.warp_coords(D, K[None], K[None], T_r0_c[None].float())
+    return {"rgb": warp.sample(texture, uv)[0], "depth": D[0], "depth_true": D[0],
+            "labels": torch.zeros(H, W, dtype=torch.int64), "K": K, "T_w_c": T_r0_c}
+
+
+class PlaneTriplets(torch.utils.data.Dataset):
+    """Triplets in the format of ``tcref.data.TripletDataset``; the query is darker."""
+
+    def __init__(self, n=16, seed=0):
+        g = torch.Generator().manual_seed(seed)
+        K = torch.tensor([[40.0, 0, (W - 1) / 2], [0, 40.0, (H - 1) / 2], [0, 0, 1]])
+        self.items = []
+        for _ in range(n):
+            texture = torch.nn.functional.interpolate(torch.rand(1, 3, H // 4, W // 4, generator=g),
+                                                      size=(H, W), mode="bilinear", align_corners=False)
+            shift = [se3.exp(torch.cat([0.2 * torch.randn(2, generator=g, dtype=torch.float64),
+                                        torch.zeros(4, dtype=torch.float64)])) for _ in range(2)]
+            r0, r1, q = (plane_frame(texture, T, K) for T in (torch.eye(4, dtype=torch.float64), *shift))
+            q["rgb"] = 0.5 * q["rgb"] + 0.2
+            self.items.append({"r0": r0, "r1": r1, "q": q, "T_r0_r1": shift[0],
+                               "T_q_r0": se3.inv(shift[1]), "T_q_r1": se3.inv(shift[1]) @ shift[0],
+                               "condition_r": "sunny", "condition_q": "night"})
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, index):
+        return self.items[index]
+
+
+def small_net():
+    torch.manual_seed(0)
+    return FeatureSaliencyNet(WIDTHS).train()
+
+
+def test_a_few_steps_reduce_the_loss_on_a_fixed_batch():
+    """Two data_small triplets, the paper's initialisation phase (lr 1e-4, lambda 10), the
+    accuracy term (the consistency terms, across conditions, are noisy for an untrained
+    network): 8 steps take the loss below half (observed: 1316 -> ~300)."""
+    from tcref.data import TripletDataset
+
+    triplets = TripletDataset(DATA, "train")
+    batch = [default_collate([triplets[0], triplets[1]])]
+    torch.manual_seed(0)
+    net = FeatureSaliencyNet().train()
+    optimizer = torch.optim.Adam(net.parameters(), lr=train.LR_INIT)
+    total = [train.train_step(net, optimizer, batch, "vo", train.LAMBDA_INIT)["total"] for _ in range(8)]
+    assert min(total[-3:]) < 0.5 * total[0], total
+
+
+def state(net):
+    return {k: v.clone() for k, v in net.state_dict().items()}
+
+
+def test_a_non_finite_batch_is_skipped_and_changes_nothing():
+    net = small_net()
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+    batches = [default_collate(PlaneTriplets(2).items)]
+    batches[0]["q"]["rgb"][0, :, 5, 7] = float("nan")
+    before = state(net)
+    stats = train.train_step(net, optimizer, batches, "full", 1.0, ITERATIONS)
+    assert stats["skipped"]
+    after = state(net)
+    assert all(torch.equal(before[k], after[k]) for k in before)  # weights and BatchNorm statistics
+    assert not optimizer.state  # Adam never stepped
+    assert all(p.grad is None for p in net.parameters())
+
+
+def test_training_reads_only_the_reference_relative_pose():
+    net = small_net()
+    clean = default_collate(PlaneTriplets(2).items)
+    poisoned = default_collate(PlaneTriplets(2).items)
+    for key in ("T_q_r0", "T_q_r1"):
+        poisoned[key][:] = float("nan")
+    for frame in ("r0", "r1", "q"):
+        poisoned[frame]["T_w_c"][:] = float("nan")
+        poisoned[frame]["depth_true"][:] = float("nan")
+    poisoned["q"]["depth"][:] = float("nan")  # the query's depth is not used either
+    net.eval()
+    expected = train.triplet_losses(net, clean, "full", 1.0, ITERATIONS)["total"]
+    assert torch.equal(train.triplet_losses(net, poisoned, "full", 1.0, ITERATIONS)["total"], expected)
+
+
+def test_schedule_is_the_papers():
+    assert train.schedule(0, 5) == (1e-4, 10.0) and train.schedule(4, 5) == (1e-4, 10.0)
+    assert train.schedule(5, 5) == (1e-5, 1.0)
+
+
+def run_main(tmp_path, dataset, *options):
+    parser = argparse.ArgumentParser()
+    train.configure_parser(parser)
+    args = parser.parse_args(["--out", str(tmp_path / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
+                              "--iterations", ",".join(map(str, ITERATIONS)), "--micro-batch", "8",
+                              "--epoch-triplets", "16", "--steps", "3", "--quiet", *options])
+    assert train._train(args, torch.device("cpu"), 0, 1, dataset) == 0
+    return torch.load(tmp_path / "net.pt", weights_only=True), list(csv.DictReader(open(tmp_path / "net.csv")))
+
+
+def test_resume_after_an_interruption_gives_the_uninterrupted_parameters(tmp_path):
+    dataset = PlaneTriplets(24)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    uninterrupted, log = run_main(tmp_path / "a", dataset)
+    interrupted, _ = run_main(tmp_path / "b", dataset, "--max-minutes", "0")  # stops after one step
+    assert interrupted["train"]["progress"]["step"] == 1 and interrupted["train"]["optimizer"] is not None
+    resumed, resumed_log = run_main(tmp_path / "b", dataset, "--resume")
+    assert resumed["train"]["progress"]["step"] == 3 and resumed["train"]["optimizer"] is None
+    for key, value in uninterrupted["model"].items():
+        assert torch.equal(value, resumed["model"][key]), key
+    assert [row["total"] for row in log] == [row["total"] for row in resumed_log]
+    assert [float(row["lr"]) for row in log] == [1e-4, 1e-5, 1e-5]  # the epoch boundary, crossed
+    loaded = FeatureSaliencyNet.load(tmp_path / "a" / "net.pt")
+    assert not loaded.training and torch.equal(loaded.state_dict()["saliency_heads.0.bias"],
+                                               uninterrupted["model"]["saliency_heads.0.bias"])
+
+
+DRIVER = """
+import os, sys, types
+import torch
+sys.path.insert(0, {tests!r})
+import test_train
+data = types.ModuleType("tcref.data")  # the synthetic triplets stand in for data_small
+data.TripletDataset = lambda root, split: test_train.PlaneTriplets(16)
+sys.modules["tcref.data"] = data
+import tcref.__main__
+import tcref.train
+nets = []
+class Recorded(tcref.train.FeatureSaliencyNet):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        nets.append(self)
+tcref.train.FeatureSaliencyNet = Recorded
+status = tcref.__main__.main(sys.argv[1:])
+torch.save(nets[0].state_dict(), os.path.join({out!r}, "rank%s.pt" % os.environ["RANK"]))
+sys.exit(status)
+"""
+
+
+def test_two_process_torchrun_keeps_replicas_identical(tmp_path):
+    driver = tmp_path / "driver.py"
+    driver.write_text(DRIVER.format(tests=str(Path(__file__).parent), out=str(tmp_path)))
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+               str(driver), "train", "--out", str(tmp_path / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
+               "--iterations", "2,2,1,1", "--micro-batch", "4", "--steps", "2", "--epoch-triplets", "16",
+               "--quiet", "--threads", "1"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    rank0, rank1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
+    initial = small_net().state_dict()
+    for key in rank0:
+        assert torch.equal(rank0[key], rank1[key]), key
+    assert not torch.equal(rank0["feature_heads.0.weight"], initial["feature_heads.0.weight"])
+    checkpoint = torch.load(tmp_path / "net.pt", weights_only=True)
+    assert checkpoint["train"]["recipe"]["processes"] == 2
+    assert torch.equal(checkpoint["model"]["feature_heads.0.weight"], rank0["feature_heads.0.weight"])
+
+
+def test_command_line_errors_are_one_line(tmp_path, capsys):
+    from tcref.__main__ import main
+
+    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "net.pt")]) == 2
+    assert "manifest.json" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "net.pt"), "--device", "tpu"]) == 2
+    assert "--device" in capsys.readouterr().err
