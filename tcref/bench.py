@@ -232,9 +232,24 @@ def measure_registration_backward(args):
     return rows
 
 
+def measure_training(args):
+    """Training triplets/s on the bundled data (network, three alignments, loss, backward)."""
+    from tcref.train import training_throughput
+
+    rows = []
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for loss in ("full", "vo"):
+            rate = training_throughput(loss=loss)
+            rows.append(dict(threads=threads, loss=loss, triplets_per_second=round(rate, 3)))
+            print(f"training      threads={threads} loss={loss:4s}: {rate:6.2f} triplets/s", flush=True)
+    return rows
+
+
 MEASUREMENTS = {  # name -> function(args) -> JSON-serialisable result; run in this order
     "registration": measure_registration,
     "registration_backward": measure_registration_backward,
+    "training": measure_training,
 }
 
 
