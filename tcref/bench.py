@@ -15,7 +15,6 @@ The inputs are :func:`analytic_scene`, a pair that is exactly consistent under t
 warp, so the timed work is that of a converging registration.
 """
 
-import json
 import os
 import statistics
 import time
@@ -25,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from tcref import align, camera, se3, warp
+from tcref.files import write_json
 from tcref.robust import huber
 
 FAR = 1e6  # metres: the depth at which exact_reference draws pixels without depth
@@ -270,8 +270,6 @@ def main(args):
     for name in args.only or MEASUREMENTS:
         results[name] = MEASUREMENTS[name](args)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    temporary = args.out.with_name(args.out.name + ".tmp")
-    temporary.write_text(json.dumps(results, indent=2) + "\n")
-    os.replace(temporary, args.out)  # atomic: a reader never sees half a file
+    write_json(args.out, results, indent=2)
     print(f"wrote {args.out}")
     return 0

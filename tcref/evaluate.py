@@ -41,7 +41,6 @@ query camera); errors in metres and degrees.
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +49,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from tcref import baselines, se3
+from tcref.files import write_atomically, write_json
 from tcref.net import FeatureSaliencyNet
 
 THRESHOLDS = (0.1, 0.25, 0.5)  # metres: success rates
@@ -196,21 +196,6 @@ def condition_pair(condition_r, condition_q, order):
     """The unordered key of a pair's conditions, e.g. ``"sunny/night"`` (display order)."""
     a, b = sorted([condition_r, condition_q], key=order.index)
     return f"{a}/{b}"
-
-
-def write_atomically(path, write):
-    """Call ``write(tmp_path)``, then rename ``tmp_path`` over ``path``; returns ``path``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
-    return path
-
-
-def write_json(path, obj):
-    """``obj`` as indented JSON at ``path``, atomically."""
-    return write_atomically(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1) + "\n"))
-
 
 
 # ---------------------------------------------------------------- the benchmark

@@ -31,7 +31,7 @@ value of the bound only matters relative to the norms of typical steps.
 **Robustness.** A step whose loss or gradient is non-finite on any process is skipped
 and counted: no optimizer update, and the BatchNorm running statistics of the step
 are restored, so a bad batch never changes the model. Checkpoints are written
-atomically (temporary file + ``os.replace``) every ``--checkpoint-every`` steps and at
+atomically (``tcref.files.write_atomically``) every ``--checkpoint-every`` steps and at
 the end; ``--resume`` continues from the last one and gives the parameters an
 uninterrupted run would have had (same data order, same optimizer state). A finished
 checkpoint keeps only the network (no optimizer state), to stay small.
@@ -55,6 +55,7 @@ from torch.utils.data import DistributedSampler, default_collate
 from tqdm import tqdm
 
 from tcref.align import align_pyramid
+from tcref.files import write_atomically
 from tcref.losses import total_loss
 from tcref.net import CHECKPOINT_KIND, SMALL_WIDTHS, FeatureSaliencyNet
 
@@ -173,10 +174,7 @@ def to_device(batch, device):
 
 def save_atomically(obj, path):
     """``torch.save`` to a temporary file beside ``path``, then rename it over ``path``."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    write_atomically(path, lambda tmp: torch.save(obj, tmp))
 
 
 def configure_parser(parser):
