@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from tcref.baselines import NAMES
+from tcref.metrics import condition_order, condition_pair
 
 COLOURS = {"identity": "0.6", "orb_pnp": "tab:orange", "sift_pnp": "tab:brown", "intensity": "tab:purple",
            "ours_vo": "tab:blue", "ours": "tab:red"}  # method -> matplotlib colour
@@ -54,8 +55,6 @@ def figure_cumulative(results, title=None):
 
 def figure_cumulative_grid(results, columns=4):
     """One panel per unordered condition pair (as the paper's Fig. translation-error-plot)."""
-    from tcref.evaluate import condition_order, condition_pair
-
     per_pair = results["per_pair"]
     order = condition_order(per_pair["condition_r"] + per_pair["condition_q"])
     keys = np.array([condition_pair(a, b, order) for a, b in zip(per_pair["condition_r"], per_pair["condition_q"])])

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from tcref import baselines, bench, se3
-from tcref.evaluate import pose_errors
+from tcref.metrics import pose_errors
 from tcref.net import FeatureSaliencyNet
 
 
