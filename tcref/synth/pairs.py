@@ -1,8 +1,8 @@
 r"""Choosing training triplets :math:`\{r_0, r_1, q\}` and test pairs from the traversals' poses.
 
 As in the paper (§3.1, §4.1): :math:`r_0` and :math:`r_1` are two frames of **one**
-traversal a few metres apart (``R1_OFFSETS`` frames, ~3 m each), whose relative pose
-:math:`T_{r_0 r_1}` a visual odometry would give; :math:`q` is a frame of **another**
+traversal one frame apart (``R1_OFFSETS``: ~1.5 m in the bundled train split, ~3 m in its
+test split), whose relative pose :math:`T_{r_0 r_1}` a visual odometry would give; :math:`q` is a frame of **another**
 traversal of the same town, whose camera is within ``MAX_DISTANCE`` metres and
 ``MAX_ANGLE`` degrees of :math:`r_0`'s (the "GPS" that says the views overlap). Among the
 candidates :math:`q` is drawn with weight :math:`e^{-\ell/\lambda}` for a baseline
@@ -15,7 +15,9 @@ import numpy as np
 
 MAX_DISTANCE = 6.0  # m between the cameras of r0 and q
 MAX_ANGLE = 15.0  # deg between the cameras of r0 and q
-R1_OFFSETS = (-2, -1, 1, 2)  # frames between r0 and r1 in their traversal
+# Frames between r0 and r1 in their traversal. One frame keeps r1 within the basin of the
+# r1 -> r0 alignment (a ~1.5 m baseline; 2-3 frames, 3-7 m, left most of them outside it).
+R1_OFFSETS = (-1, 1)
 BASELINE_SCALE = 0.9  # m, lambda of the weight exp(-baseline / lambda)
 
 

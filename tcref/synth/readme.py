@@ -53,10 +53,11 @@ consistency uses `T_r0_r1`, the relative pose within one traversal.
 
 ## Contents
 
-- {stats['frames']} frames ({width}×{height} px) in {len(sequences)} traversals of two towns, a frame every
-  ~{train['frame_spacing_m']:.0f} m: **train**, town seed {train['seed']}, a {train['route_length_m']:.0f} m route with
-  {_plural(train['bends'], 'bend')}; **test**, town seed {test['seed']}, a different town, a
-  {test['route_length_m']:.0f} m route with {_plural(test['bends'], 'bend')}.
+- {stats['frames']} frames ({width}×{height} px) in {len(sequences)} traversals of two towns:
+  **train**, town seed {train['seed']}, a {train['route_length_m']:.0f} m route with
+  {_plural(train['bends'], 'bend')} and a frame every ~{train['frame_spacing_m']:g} m; **test**, town seed
+  {test['seed']}, a different town, a {test['route_length_m']:.0f} m route with
+  {_plural(test['bends'], 'bend')} and a frame every ~{test['frame_spacing_m']:g} m.
 {triplet_line('train_triplets')}
 {triplet_line('test_triplets')}
 - `test_pairs`: {stats['test_pairs']['count']} pairs (r0, q) of the test triplets, for the benchmark.

@@ -57,7 +57,7 @@ class Split:
 
 ALL = tuple(CONDITIONS)
 SIZES = {
-    "bundled": {"train": Split(165.0, 2, 3.0, ALL + ("sunny", "overcast")),
+    "bundled": {"train": Split(90.0, 2, 1.5, ALL + ("sunny", "overcast")),
                 "test": Split(60.0, 1, 3.0, ALL + ALL, triplets_per_frame=1)},
     "tiny": {"train": Split(6.0, 1, 3.0, ("sunny", "night"), approach=12.0),
              "test": Split(3.0, 1, 3.0, ("rain",), approach=12.0)},
