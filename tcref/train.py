@@ -19,6 +19,9 @@ odometry); the ground-truth query poses of a triplet are never touched.
   with ``set_epoch(pass)``), so the schedule's epoch need not be a data pass;
 - ``--loss vo`` ("Ours (VO)") drops the two consistency terms and keeps
   :math:`\lambda \sum_k L_a` (Adam is invariant to the constant factor).
+- ``--init CHECKPOINT`` starts from a trained network's weights with a fresh optimizer
+  (fine-tuning, e.g. Ours from Ours (VO)) instead of random ones, and
+  ``--epoch-triplets 0`` leaves out the initialisation epoch.
 
 **Gradient clipping (a deviation).** The gradient of a step is rescaled to norm at most
 ``MAX_GRAD_NORM``. The paper does not mention it, but through 40 unrolled Gauss-Newton
@@ -183,7 +186,10 @@ def configure_parser(parser):
     parser.add_argument("--log", help="CSV log of every term per step (default: --out with .csv)")
     parser.add_argument("--loss", choices=["full", "vo"], default="full", help="full: Ours; vo: Ours (VO)")
     parser.add_argument("--steps", type=int, help="optimizer steps in all (default: 2 epochs)")
-    parser.add_argument("--epoch-triplets", type=int, help="triplets per schedule epoch (default: all)")
+    parser.add_argument("--epoch-triplets", type=int, help="triplets of the initialisation epoch (default: all; "
+                        "0: none, every step at the later learning rate and lambda)")
+    parser.add_argument("--init", metavar="CHECKPOINT", help="start from this checkpoint's weights (e.g. Ours (VO)) "
+                        "with a fresh optimizer, instead of random weights")
     parser.add_argument("--micro-batch", type=int, default=1, help="triplets per forward pass (default: 1)")
     parser.add_argument("--iterations", default="16,12,8,4", help="iterations per level, coarsest first")
     parser.add_argument("--widths", default=",".join(map(str, SMALL_WIDTHS)), help="encoder channels")
@@ -238,25 +244,33 @@ def _train(args, device, rank, world, dataset):
         raise ValueError(f"--micro-batch {args.micro_batch} × {world} processes must divide the "
                          f"effective mini-batch of {EFFECTIVE_BATCH}")
     accumulation = EFFECTIVE_BATCH // per_step
-    epoch_triplets = args.epoch_triplets or len(dataset)
+    epoch_triplets = len(dataset) if args.epoch_triplets is None else args.epoch_triplets
+    if epoch_triplets < 0 or (epoch_triplets == 0 and args.steps is None):
+        raise ValueError("--epoch-triplets: expected a positive count, or 0 together with --steps")
     steps_per_epoch = math.ceil(epoch_triplets / EFFECTIVE_BATCH)
     steps = args.steps or 2 * steps_per_epoch
     recipe = {"loss": args.loss, "seed": args.seed, "epoch_triplets": epoch_triplets, "steps": steps,
               "steps_per_epoch": steps_per_epoch, "iterations": iterations, "effective_batch": EFFECTIVE_BATCH,
-              "micro_batch": args.micro_batch, "processes": world}
+              "micro_batch": args.micro_batch, "processes": world, "init": args.init}
     log_path = Path(args.log or Path(args.out).with_suffix(".csv"))
 
     torch.manual_seed(args.seed)
     net = FeatureSaliencyNet(widths).to(device)
     optimizer = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=LR_INIT)
     progress = {"step": 0, "skipped_steps": 0, "elapsed_s": 0.0}
+    if args.init and not args.resume:
+        start_from = FeatureSaliencyNet.load(args.init)
+        if start_from.config != net.config:
+            raise ValueError(f"--init {args.init}: a network of other widths ({start_from.config}); "
+                             f"expected {net.config}")
+        net.load_state_dict(start_from.state_dict())
     if args.resume:
         checkpoint = torch.load(args.out, map_location=device, weights_only=True)
         if checkpoint.get("kind") != CHECKPOINT_KIND or "train" not in checkpoint:
             raise ValueError(f"{args.out}: not a tcref training checkpoint")
         if checkpoint["train"]["optimizer"] is None:
             raise ValueError(f"{args.out}: that run is finished (no optimizer state kept)")
-        changed = [k for k in recipe if k != "steps" and checkpoint["train"]["recipe"][k] != recipe[k]]
+        changed = [k for k in recipe if k != "steps" and checkpoint["train"]["recipe"].get(k) != recipe[k]]
         if changed or checkpoint["config"] != net.config:
             raise ValueError(f"{args.out}: saved with other settings ({', '.join(changed) or 'widths'})")
         net.load_state_dict(checkpoint["model"])
@@ -300,7 +314,7 @@ def _train(args, device, rank, world, dataset):
         progress["step"] += 1
         progress["skipped_steps"] += stats["skipped"]
         progress["elapsed_s"] = time.perf_counter() - start
-        row = {"step": step, "epoch": step // steps_per_epoch, "lr": lr, "lam": lam,
+        row = {"step": step, "epoch": step // steps_per_epoch if steps_per_epoch else 1, "lr": lr, "lam": lam,
                "skipped_steps": progress["skipped_steps"], "elapsed_s": round(progress["elapsed_s"], 1),
                **{k: round(v, 6) for k, v in stats.items() if k in LOG_FIELDS}}
         out_of_time = torch.tensor(float(args.max_minutes is not None

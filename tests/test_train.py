@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 from torch.utils.data import default_collate
 
@@ -143,6 +144,33 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_parameters(tmp_pat
     assert not loaded.training and torch.equal(loaded.state_dict()["saliency_heads.0.bias"],
                                                uninterrupted["model"]["saliency_heads.0.bias"])
 
+
+
+def test_init_starts_from_a_checkpoint_and_epoch_zero_skips_the_initialisation_epoch(tmp_path):
+    dataset = PlaneTriplets(24)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    first, _ = run_main(tmp_path / "a", dataset, "--loss", "vo")
+    parser = argparse.ArgumentParser()
+    train.configure_parser(parser)
+    args = parser.parse_args(["--out", str(tmp_path / "b" / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
+                              "--iterations", ",".join(map(str, ITERATIONS)), "--micro-batch", "8",
+                              "--epoch-triplets", "0", "--steps", "1", "--quiet",
+                              "--init", str(tmp_path / "a" / "net.pt")])
+    assert train._train(args, torch.device("cpu"), 0, 1, dataset) == 0
+    second = torch.load(tmp_path / "b" / "net.pt", weights_only=True)
+    log = list(csv.DictReader(open(tmp_path / "b" / "net.csv")))
+    assert [(float(row["lr"]), float(row["lam"])) for row in log] == [(1e-5, 1.0)]
+    assert second["train"]["recipe"]["init"] == str(tmp_path / "a" / "net.pt")
+    weights = [k for k, v in first["model"].items() if v.is_floating_point() and "running" not in k]
+    change = [(first["model"][k] - second["model"][k]).abs().max().item() for k in weights]
+    assert 0 < max(change) <= 2e-5  # one Adam step of lr 1e-5 away from the --init weights
+    args.init, args.widths = str(tmp_path / "a" / "net.pt"), "4,4,4,4,4"
+    with pytest.raises(ValueError, match="--init"):
+        train._train(args, torch.device("cpu"), 0, 1, dataset)
+    args.widths, args.steps = ",".join(map(str, WIDTHS)), None
+    with pytest.raises(ValueError, match="--epoch-triplets"):
+        train._train(args, torch.device("cpu"), 0, 1, dataset)
 
 DRIVER = """
 import os, sys, types
