@@ -120,6 +120,10 @@ def test_triplets_obey_the_sampler_limits_and_mostly_cross_conditions():
         assert baseline.max() <= pairs.MAX_DISTANCE and angle.max() <= pairs.MAX_ANGLE
         assert 0.9 < np.median(baseline) < 1.6 and baseline.max() > 3.5  # the paper: median 1.25 m, up to 6 m
         assert np.mean([condition[a] != condition[b] for a, b in zip(r, q)]) > 0.8
+        if name == "train":  # r1 within the solver's basin around r0 (notebook 04: ~1.5 m)
+            step, _ = pairs.baseline_and_angle(np.stack([poses[a][i] for a, i in zip(r, r0)]),
+                                               np.stack([poses[a][i] for a, i in zip(r, r1)]))
+            assert np.median(step) < 2.0 and step.max() < 3.0
     assert len(data.load_pairs(ROOT, "test")) >= 200
 
 
