@@ -48,7 +48,7 @@ def figure_cumulative(results, title=None):
     figure, ax = plt.subplots(figsize=(6, 4.2))
     title = title or f"Cumulative relocalization accuracy ({results['pairs']} test pairs)"
     plot_cumulative(ax, _per_pair(results), title)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="upper left", fontsize=8)  # the curves rise from the lower left
     figure.tight_layout()
     return figure
 
