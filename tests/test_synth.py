@@ -115,14 +115,13 @@ def test_triplets_obey_the_sampler_limits_and_mostly_cross_conditions():
         r, r0, r1, q, iq = zip(*triplets)
         assert all(split[a] == split[b] == name and a != b for a, b in zip(r, q))
         assert all(b - a in pairs.R1_OFFSETS for a, b in zip(r0, r1))
-        baseline, angle = pairs.baseline_and_angle(np.stack([poses[a][i] for a, i in zip(r, r0)]),
-                                                   np.stack([poses[b][i] for b, i in zip(q, iq)]))
+        T_w_r0 = np.stack([poses[a][i] for a, i in zip(r, r0)])
+        baseline, angle = pairs.baseline_and_angle(T_w_r0, np.stack([poses[b][i] for b, i in zip(q, iq)]))
         assert baseline.max() <= pairs.MAX_DISTANCE and angle.max() <= pairs.MAX_ANGLE
         assert 0.9 < np.median(baseline) < 1.6 and baseline.max() > 3.5  # the paper: median 1.25 m, up to 6 m
         assert np.mean([condition[a] != condition[b] for a, b in zip(r, q)]) > 0.8
         if name == "train":  # r1 within the solver's basin around r0 (notebook 04: ~1.5 m)
-            step, _ = pairs.baseline_and_angle(np.stack([poses[a][i] for a, i in zip(r, r0)]),
-                                               np.stack([poses[a][i] for a, i in zip(r, r1)]))
+            step, _ = pairs.baseline_and_angle(T_w_r0, np.stack([poses[a][i] for a, i in zip(r, r1)]))
             assert np.median(step) < 2.0 and step.max() < 3.0
     assert len(data.load_pairs(ROOT, "test")) >= 200
 

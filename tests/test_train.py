@@ -117,13 +117,17 @@ def test_schedule_is_the_papers():
     assert train.schedule(5, 5) == (1e-5, 1.0)
 
 
-def run_main(tmp_path, dataset, *options):
+def parse_options(tmp_path, *options):
+    """The trainer's arguments for a small run writing ``tmp_path / "net.pt"``; later options win."""
     parser = argparse.ArgumentParser()
     train.configure_parser(parser)
-    args = parser.parse_args(["--out", str(tmp_path / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
+    return parser.parse_args(["--out", str(tmp_path / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
                               "--iterations", ",".join(map(str, ITERATIONS)), "--micro-batch", "8",
                               "--epoch-triplets", "16", "--steps", "3", "--quiet", *options])
-    assert train._train(args, torch.device("cpu"), 0, 1, dataset) == 0
+
+
+def run_main(tmp_path, dataset, *options):
+    assert train._train(parse_options(tmp_path, *options), torch.device("cpu"), 0, 1, dataset) == 0
     return torch.load(tmp_path / "net.pt", weights_only=True), list(csv.DictReader(open(tmp_path / "net.csv")))
 
 
@@ -151,26 +155,20 @@ def test_init_starts_from_a_checkpoint_and_epoch_zero_skips_the_initialisation_e
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     first, _ = run_main(tmp_path / "a", dataset, "--loss", "vo")
-    parser = argparse.ArgumentParser()
-    train.configure_parser(parser)
-    args = parser.parse_args(["--out", str(tmp_path / "b" / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
-                              "--iterations", ",".join(map(str, ITERATIONS)), "--micro-batch", "8",
-                              "--epoch-triplets", "0", "--steps", "1", "--quiet",
-                              "--init", str(tmp_path / "a" / "net.pt")])
-    assert train._train(args, torch.device("cpu"), 0, 1, dataset) == 0
-    second = torch.load(tmp_path / "b" / "net.pt", weights_only=True)
-    log = list(csv.DictReader(open(tmp_path / "b" / "net.csv")))
+    init = str(tmp_path / "a" / "net.pt")
+    second, log = run_main(tmp_path / "b", dataset, "--epoch-triplets", "0", "--steps", "1", "--init", init)
     assert [(float(row["lr"]), float(row["lam"])) for row in log] == [(1e-5, 1.0)]
-    assert second["train"]["recipe"]["init"] == str(tmp_path / "a" / "net.pt")
+    assert second["train"]["recipe"]["init"] == init
     weights = [k for k, v in first["model"].items() if v.is_floating_point() and "running" not in k]
     change = [(first["model"][k] - second["model"][k]).abs().max().item() for k in weights]
     assert 0 < max(change) <= 2e-5  # one Adam step of lr 1e-5 away from the --init weights
-    args.init, args.widths = str(tmp_path / "a" / "net.pt"), "4,4,4,4,4"
     with pytest.raises(ValueError, match="--init"):
-        train._train(args, torch.device("cpu"), 0, 1, dataset)
-    args.widths, args.steps = ",".join(map(str, WIDTHS)), None
+        run_main(tmp_path / "b", dataset, "--widths", "4,4,4,4,4", "--init", init)
+    args = parse_options(tmp_path / "b", "--epoch-triplets", "0", "--init", init)
+    args.steps = None
     with pytest.raises(ValueError, match="--epoch-triplets"):
         train._train(args, torch.device("cpu"), 0, 1, dataset)
+
 
 DRIVER = """
 import os, sys, types
