@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from tcref import align, camera, se3, warp
-from tcref.files import write_json
+from tcref.files import check_output, write_json
 from tcref.robust import huber
 
 FAR = 1e6  # metres: the depth at which exact_reference draws pixels without depth
@@ -265,6 +265,7 @@ def configure_parser(parser):
 def main(args):
     if min(args.threads) < 1 or args.repeats < 1 or args.baseline_repeats < 1:
         raise ValueError("--threads, --repeats and --baseline-repeats must be positive")
+    check_output(args.out, "--out")
     results = dict(torch=torch.__version__, cpu_count=os.cpu_count(), image_size=[160, 96],
                    iterations=[16, 12, 8, 4], dtype="float32")
     for name in args.only or MEASUREMENTS:

@@ -67,6 +67,8 @@ def load_manifest(root="data_small"):
         ``pairs`` {split: file}, ``seed``, ``depth_scale`` (m per PNG unit), ``labels``.
     """
     path = Path(root) / "manifest.json"
+    if Path(root).is_file():
+        raise ValueError(f"{root}: is a file; expected a dataset folder (manifest.json inside)")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file; make the dataset with python -m tcref make-data --out {root}")
     try:

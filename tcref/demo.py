@@ -14,7 +14,8 @@ from pathlib import Path
 
 import torch
 
-from tcref import evaluate
+from tcref import evaluate, floats
+from tcref.files import check_output
 
 PAIRS = 80  # test pairs the demo evaluates, spread evenly over the 240 (None: all of them)
 TRIPLETS = 80  # test triplets for the relative pose error (the same spread: their (r0, q) are the pairs)
@@ -48,7 +49,9 @@ def main(args):
     if not (root / "manifest.json").is_file():
         raise FileNotFoundError(f"{root / 'manifest.json'}: the bundled dataset is missing; run the demo from "
                                 f"the repository root, or rebuild it with python -m tcref make-data --out data_small")
+    check_output(args.out, "--out", folder=True)
     networks = evaluate.load_networks([root / "models" / "ours.pt", root / "models" / "ours_vo.pt"])
+    print(floats.describe())
     results = evaluate.run_benchmark(root, networks, max_pairs=args.max_pairs, max_triplets=args.max_triplets,
                                      progress=not args.quiet)
     print(f"\nRelocalization of {results['pairs']} of the {results['test_pairs']} test pairs of {root} "

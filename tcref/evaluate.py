@@ -23,8 +23,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from tcref import baselines
-from tcref.files import write_atomically, write_json
+from tcref import baselines, floats
+from tcref.files import check_output, read_checkpoint, write_atomically, write_json
 from tcref.metrics import (CLASSES, condition_order, condition_pair, median_matrix, pose_errors,
                            relative_pose_error, relative_saliency, summarize, summarize_saliency)
 from tcref.net import FeatureSaliencyNet
@@ -41,12 +41,12 @@ def load_networks(paths):
     """
     networks = {}
     for path in map(Path, paths):
-        if not path.is_file():
+        if not path.exists():
             loss = "vo" if "vo" in path.stem else "full"
             raise FileNotFoundError(f"{path}: no such checkpoint; train one with python -m tcref train "
                                     f"--loss {loss} --out {path} (or pass --checkpoint with other files)")
         net = FeatureSaliencyNet.load(path)
-        recipe = torch.load(path, map_location="cpu", weights_only=True).get("train", {}).get("recipe", {})
+        recipe = read_checkpoint(path).get("train", {}).get("recipe", {})
         if recipe.get("loss") not in ("full", "vo"):
             raise ValueError(f"{path}: the checkpoint does not record its training loss (full or vo)")
         name = {"full": "ours", "vo": "ours_vo"}[recipe["loss"]]
@@ -285,11 +285,15 @@ def main(args):
             raise ValueError(f"--{name.replace('_', '-')}: expected a count >= 0, got {getattr(args, name)}")
     if args.batch_size < 1:
         raise ValueError(f"--batch-size: expected >= 1, got {args.batch_size}")
+    if Path(args.data).is_file():
+        raise ValueError(f"--data {args.data}: is a file; expected a dataset folder (manifest.json inside)")
+    check_output(args.out or Path(args.data) / "results", "--out", folder=True)
     if not (Path(args.data) / "manifest.json").is_file():
         raise FileNotFoundError(f"{Path(args.data) / 'manifest.json'}: no dataset there; make one with "
                                 f"python -m tcref make-data --out {args.data}")
     networks = load_networks(args.checkpoint)
     methods = args.methods.split(",") if args.methods else None
+    print(floats.describe())
     results = run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets,
                             args.batch_size, progress=not args.quiet)
     print(format_table(results))

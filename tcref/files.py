@@ -1,8 +1,11 @@
-"""Writing files so that nothing written is lost: a reader (or a crash) never sees half a file.
+"""Reading and writing tcref's files: nothing written is ever half a file, and a file or
+folder a user names that cannot serve ends in a ``ValueError`` naming it.
 
 Every file tcref writes — checkpoints, results, benchmarks — goes to a temporary file
 beside its destination, which is then renamed over it (``os.replace`` is atomic on one
-file system).
+file system). :func:`check_output` runs before a command starts its work, so that a
+wrong ``--out`` fails at once, not after the work; :func:`read_checkpoint` is the one
+place that opens a checkpoint.
 """
 
 import json
@@ -22,3 +25,50 @@ def write_atomically(path, write):
 def write_json(path, obj, indent=1):
     """``obj`` as indented JSON at ``path``, atomically; returns ``path``."""
     return write_atomically(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=indent) + "\n"))
+
+
+def check_output(path, option, folder=False):
+    """Check, before any work, that ``path`` can be written as a file (or made as a folder).
+
+    Raises:
+        ValueError: naming ``option`` and ``path``, when ``path`` is a folder where a file is
+        expected (a file where a folder is expected), or a parent of it is a file.
+    """
+    path = Path(path)
+    if path.exists() and path.is_dir() != folder:
+        expected = "a folder" if folder else "a file name"
+        raise ValueError(f"{option} {path}: is a {'file' if folder else 'folder'}; expected {expected}")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{option} {path}: {parent} is a file, so nothing can be written below it")
+
+
+TRAIN_CHECKPOINT = "a checkpoint written by python -m tcref train"
+
+
+def read_checkpoint(path, map_location="cpu", expected=TRAIN_CHECKPOINT):
+    """The dict stored in a torch checkpoint (``torch.load``, weights only), by default one of
+    ``python -m tcref train``; ``expected`` says what it should be, for the messages.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: naming the file, when it is a folder, not a torch checkpoint, truncated,
+        or holds something other than a dict.
+    """
+    import torch  # here: writing files needs no torch (make-data runs without it)
+
+    path = Path(path)
+    expected = f"expected {expected} (complete, not truncated)"
+    if path.is_dir():
+        raise ValueError(f"{path}: is a folder; {expected}")
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    try:
+        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as error:  # torch.load raises UnpicklingError, RuntimeError, EOFError, ... by file
+        raise ValueError(f"{path}: not a readable torch checkpoint ({type(error).__name__}); {expected}") from None
+    if not isinstance(checkpoint, dict):
+        raise ValueError(f"{path}: holds a {type(checkpoint).__name__}, not a dict; {expected}")
+    return checkpoint

@@ -44,6 +44,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from tcref.files import read_checkpoint
+
 VGG16_WIDTHS = (64, 128, 256, 512, 512)  # channels of the 5 blocks of VGG-16
 SMALL_WIDTHS = (8, 16, 32, 64, 64)  # the default, trainable encoder (same layout)
 CONVS_PER_BLOCK = (2, 2, 3, 3, 3)  # VGG-16 configuration "D"
@@ -176,7 +178,7 @@ class FeatureSaliencyNet(nn.Module):
         Raises:
             FileNotFoundError: no such file. ValueError: it lacks VGG-16's conv weights.
         """
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = read_checkpoint(path, expected="a torchvision VGG-16 state dict")
         net = cls(VGG16_WIDTHS, feature_channels, freeze_encoder=True)
         wanted = net.encoder.state_dict()
         found = {k: v for k, v in state.items() if k in wanted}
@@ -192,14 +194,18 @@ class FeatureSaliencyNet(nn.Module):
         """A network saved by ``tcref.train`` (``python -m tcref train``), in eval mode.
 
         Raises:
-            FileNotFoundError: no such file. ValueError: the file is not such a checkpoint.
+            FileNotFoundError: no such file. ValueError: naming the file, when it is not such a
+            checkpoint (another file, a truncated one, another kind, other weights).
         """
-        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
-        if not isinstance(checkpoint, dict) or checkpoint.get("kind") != CHECKPOINT_KIND:
+        checkpoint = read_checkpoint(path, map_location)
+        if checkpoint.get("kind") != CHECKPOINT_KIND or not {"config", "model"} <= checkpoint.keys():
             raise ValueError(f"{path}: not a tcref network checkpoint (expected kind "
                              f"'{CHECKPOINT_KIND}', written by python -m tcref train)")
-        net = cls(**checkpoint["config"])
-        net.load_state_dict(checkpoint["model"])
+        try:
+            net = cls(**checkpoint["config"])
+            net.load_state_dict(checkpoint["model"])
+        except (TypeError, RuntimeError) as error:
+            raise ValueError(f"{path}: its weights do not fit a FeatureSaliencyNet ({type(error).__name__})") from None
         return net.eval()
 
 

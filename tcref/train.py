@@ -58,7 +58,7 @@ from torch.utils.data import DistributedSampler, default_collate
 from tqdm import tqdm
 
 from tcref.align import align_pyramid
-from tcref.files import write_atomically
+from tcref.files import check_output, read_checkpoint, write_atomically
 from tcref.losses import total_loss
 from tcref.net import CHECKPOINT_KIND, SMALL_WIDTHS, FeatureSaliencyNet
 
@@ -253,6 +253,8 @@ def _train(args, device, rank, world, dataset):
               "steps_per_epoch": steps_per_epoch, "iterations": iterations, "effective_batch": EFFECTIVE_BATCH,
               "micro_batch": args.micro_batch, "processes": world, "init": args.init}
     log_path = Path(args.log or Path(args.out).with_suffix(".csv"))
+    check_output(args.out, "--out")
+    check_output(log_path, "--log")
 
     torch.manual_seed(args.seed)
     net = FeatureSaliencyNet(widths).to(device)
@@ -265,7 +267,10 @@ def _train(args, device, rank, world, dataset):
                              f"expected {net.config}")
         net.load_state_dict(start_from.state_dict())
     if args.resume:
-        checkpoint = torch.load(args.out, map_location=device, weights_only=True)
+        if not Path(args.out).exists():
+            raise FileNotFoundError(f"--resume: nothing to resume, {args.out} does not exist; start the run "
+                                    f"without --resume (it checkpoints to --out {args.out} as it goes)")
+        checkpoint = read_checkpoint(args.out, device)
         if checkpoint.get("kind") != CHECKPOINT_KIND or "train" not in checkpoint:
             raise ValueError(f"{args.out}: not a tcref training checkpoint")
         if checkpoint["train"]["optimizer"] is None:

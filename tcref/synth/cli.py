@@ -10,6 +10,7 @@ number of ``--workers``.
 
 import time
 
+from tcref.files import check_output
 from tcref.synth import writer
 
 
@@ -27,6 +28,7 @@ def configure_parser(parser):
 def main(args):
     """Generate the dataset; returns the exit status."""
     start = time.perf_counter()
+    check_output(args.out, "--out", folder=True)
     manifest = writer.generate(args.out, seed=args.seed, size=args.size, workers=args.workers, force=args.force)
     stats = manifest["statistics"]
     print(f"wrote {stats['frames']} frames, {stats['train_triplets']['count']} train triplets, "

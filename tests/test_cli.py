@@ -1,0 +1,79 @@
+"""python -m tcref: a file or folder argument that cannot serve ends in one line naming it
+and what was expected, exit status 2, before any work; evaluate and demo print their float
+settings."""
+
+import json
+
+import pytest
+
+from tcref import __main__ as cli
+from tcref import demo
+from test_files import BUNDLED, NOT_CHECKPOINTS, not_a_checkpoint
+
+DATA = str(BUNDLED.parents[1])
+
+
+def one_line_error(capsys, *names):
+    """The error printed to stderr: one line, mentioning every one of ``names``."""
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and error.startswith("python -m tcref "), error
+    for name in names:
+        assert str(name) in error, (name, error)
+    return error
+
+
+@pytest.mark.parametrize("kind", NOT_CHECKPOINTS)
+def test_a_file_that_is_not_a_checkpoint(tmp_path, capsys, monkeypatch, kind):
+    path = not_a_checkpoint(tmp_path, kind)
+    assert cli.main(["evaluate", "--data", DATA, "--checkpoint", str(path), "--out", str(tmp_path / "out")]) == 2
+    one_line_error(capsys, path, "expected")
+    assert cli.main(["train", "--data", DATA, "--out", str(tmp_path / "new.pt"), "--init", str(path)]) == 2
+    one_line_error(capsys, path, "expected")
+    if kind != "folder":  # (a folder as --out is a test below)
+        assert cli.main(["train", "--data", DATA, "--out", str(path), "--resume"]) == 2
+        one_line_error(capsys, path, "expected")
+    bundled = tmp_path / "bundled"
+    (bundled / "models").mkdir(parents=True)
+    (bundled / "manifest.json").write_text("{}")
+    path.rename(bundled / "models" / "ours.pt")
+    monkeypatch.setattr(demo, "bundled_root", lambda: bundled)
+    assert cli.main(["demo", "--out", str(tmp_path / "demo_out")]) == 2
+    one_line_error(capsys, "ours.pt", "expected")
+
+
+def test_resume_with_nothing_to_resume_says_how_to_start(tmp_path, capsys):
+    out = tmp_path / "new.pt"
+    assert cli.main(["train", "--data", DATA, "--out", str(out), "--resume"]) == 2
+    error = one_line_error(capsys, out, "nothing to resume", "without --resume")
+    assert "Errno" not in error
+
+
+def test_file_and_folder_arguments_of_every_command(tmp_path, capsys):
+    afile, folder = tmp_path / "afile", tmp_path / "folder"
+    afile.write_text("x")
+    folder.mkdir()
+    cases = [  # argv, what the message must name
+        (["evaluate", "--data", str(afile)], ["--data", afile, "folder"]),
+        (["evaluate", "--data", DATA, "--out", str(afile), "--checkpoint"], ["--out", afile, "folder"]),
+        (["demo", "--out", str(afile)], ["--out", afile, "folder"]),
+        (["train", "--data", str(afile), "--out", str(tmp_path / "n.pt")], [afile, "folder"]),
+        (["train", "--data", DATA, "--out", str(folder)], ["--out", folder, "file name"]),
+        (["train", "--data", DATA, "--out", str(afile / "n.pt")], ["--out", afile, "is a file"]),
+        (["train", "--data", DATA, "--out", str(tmp_path / "n.pt"), "--log", str(folder)], ["--log", folder]),
+        (["bench", "--out", str(folder)], ["--out", folder, "file name"]),
+        (["make-data", "--out", str(afile)], ["--out", afile, "folder"]),
+        (["make-data", "--out", str(afile / "town")], ["--out", afile, "is a file"]),
+    ]
+    for argv, names in cases:
+        assert cli.main(argv) == 2, argv
+        one_line_error(capsys, *names)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "folder"] and not any(folder.iterdir())
+
+
+def test_evaluate_prints_its_float_settings(tmp_path, capsys):
+    argv = ["evaluate", "--data", DATA, "--checkpoint", "--methods", "identity", "--max-pairs", "2",
+            "--max-triplets", "0", "--out", str(tmp_path), "--quiet"]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("float settings: torch ") and "ATEN_CPU_CAPABILITY=" in printed
+    assert json.loads((tmp_path / "results.json").read_text())["pairs"] == 2

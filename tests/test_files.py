@@ -1,0 +1,70 @@
+"""tcref.files: atomic writes, the checks of output paths, and the one reader of checkpoints."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from tcref.files import check_output, read_checkpoint, write_json
+from tcref.net import FeatureSaliencyNet
+
+BUNDLED = Path(__file__).resolve().parents[1] / "data_small" / "models" / "ours.pt"
+NOT_CHECKPOINTS = ("text", "truncated", "empty", "folder", "tensor")
+
+
+def not_a_checkpoint(tmp_path, kind):
+    """A path that a user might pass where a checkpoint is expected, of one kind of wrong."""
+    path = tmp_path / f"{kind}.pt"
+    if kind == "text":
+        path.write_text("# tcref\n\nA readable, tested reference implementation.\n")
+    elif kind == "truncated":  # a real checkpoint, cut short (an interrupted copy)
+        path.write_bytes(BUNDLED.read_bytes()[:300_000])
+    elif kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "folder":
+        path.mkdir()
+    elif kind == "tensor":  # a valid torch file that is not a checkpoint dict
+        torch.save(torch.zeros(3), path)
+    return path
+
+
+@pytest.mark.parametrize("kind", NOT_CHECKPOINTS)
+def test_read_checkpoint_names_the_file_and_what_was_expected(tmp_path, kind):
+    path = not_a_checkpoint(tmp_path, kind)
+    with pytest.raises(ValueError) as error:
+        read_checkpoint(path)
+    message = str(error.value)
+    assert message.startswith(str(path)) and "expected a checkpoint written by python -m tcref train" in message
+    assert "\n" not in message
+
+
+@pytest.mark.parametrize("kind", NOT_CHECKPOINTS)
+def test_network_load_raises_value_error_naming_the_file(tmp_path, kind):
+    path = not_a_checkpoint(tmp_path, kind)
+    with pytest.raises(ValueError, match=str(path)):
+        FeatureSaliencyNet.load(path)
+
+
+def test_read_checkpoint_of_a_missing_file_and_of_a_real_one(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.pt: no such checkpoint file"):
+        read_checkpoint(tmp_path / "missing.pt")
+    assert read_checkpoint(BUNDLED)["kind"] == "tcref.FeatureSaliencyNet"
+
+
+def test_check_output(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "folder").mkdir()
+    check_output(tmp_path / "new" / "deeper" / "net.pt", "--out")  # parents are made later
+    check_output(tmp_path / "folder", "--out", folder=True)
+    with pytest.raises(ValueError, match="--out .*folder: is a folder; expected a file name"):
+        check_output(tmp_path / "folder", "--out")
+    with pytest.raises(ValueError, match="--out .*afile: is a file; expected a folder"):
+        check_output(tmp_path / "afile", "--out", folder=True)
+    with pytest.raises(ValueError, match="afile is a file, so nothing can be written below it"):
+        check_output(tmp_path / "afile" / "sub" / "net.pt", "--out")
+
+
+def test_write_json_replaces_the_file_whole(tmp_path):
+    path = write_json(tmp_path / "r.json", {"a": 1})
+    write_json(path, {"b": 2})
+    assert path.read_text() == '{\n "b": 2\n}\n' and [p.name for p in tmp_path.iterdir()] == ["r.json"]
