@@ -21,7 +21,10 @@ The detector, RANSAC and normalisation settings were chosen on 80 pairs of the
 *training* town (its triplets' ``(r0, q)``), never on the test pairs: a SIFT contrast
 threshold of 0.005 relocalized about twice as many of them within 0.25 m as OpenCV's
 default 0.04, and standardized intensities twice as many as raw ones.
-- ``ours_vo``, ``ours``: a trained ``tcref.net.FeatureSaliencyNet`` (accuracy loss
+- ``handcrafted``: the same solver on the hand-made invariant features of
+  ``tcref.handcrafted`` (local contrast normalisation and its normalised gradient, 3
+  channels), no saliency: what a learned feature must beat.
+- ``warmstart``, ``ours_vo``, ``ours``: a trained ``tcref.net.FeatureSaliencyNet`` (accuracy loss
   alone, or the full loss) gives features and saliency, then ``align_pyramid``
   (:func:`network_pose`).
 """
@@ -31,6 +34,7 @@ import numpy as np
 import torch
 
 from tcref import align
+from tcref import handcrafted as handcrafted_features
 
 ITERATIONS = (16, 12, 8, 4)  # Gauss-Newton iterations per level, coarsest first (paper §4)
 GRAY = (0.299, 0.587, 0.114)  # ITU-R BT.601 luma weights of R, G, B
@@ -166,6 +170,15 @@ def intensity(rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
 
 
 @torch.no_grad()
+def handcrafted(rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
+    """Direct alignment of the hand-made features of ``tcref.handcrafted`` (3 channels), no saliency."""
+    F_r = handcrafted_features.feature_pyramid(grayscale(rgb_r), len(iterations))
+    F_q = handcrafted_features.feature_pyramid(grayscale(rgb_q), len(iterations))
+    T_q_r = align.align_pyramid(F_r, None, depth_r, K_r, F_q, None, K_q, iterations=iterations)[-1]
+    return T_q_r.double(), torch.zeros(rgb_r.shape[0], dtype=torch.bool)
+
+
+@torch.no_grad()
 def network_pose(net, rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
     r"""The learned method: features and saliency of both images, then Eq. (photometric-error).
 
@@ -193,5 +206,6 @@ def network_method(net, iterations=ITERATIONS):
 
 
 NAMES = {"identity": "Identity", "orb_pnp": "ORB + PnP", "sift_pnp": "SIFT + PnP",
-         "intensity": "Raw intensity", "ours_vo": "Ours (VO)", "ours": "Ours"}  # key -> label
-CLASSICAL = {"identity": identity, "orb_pnp": orb_pnp, "sift_pnp": sift_pnp, "intensity": intensity}
+         "intensity": "Raw intensity", "handcrafted": "Hand-made", "warmstart": "Warm start", "ours_vo": "Ours (VO)", "ours": "Ours"}  # key -> label
+CLASSICAL = {"identity": identity, "orb_pnp": orb_pnp, "sift_pnp": sift_pnp, "intensity": intensity,
+             "handcrafted": handcrafted}

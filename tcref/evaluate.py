@@ -31,7 +31,8 @@ from tcref.net import FeatureSaliencyNet
 
 
 def load_networks(paths):
-    """Trained networks by method name (``"ours"``: full loss, ``"ours_vo"``: accuracy loss alone).
+    """Trained networks by method name (``"ours"``: full loss, ``"ours_vo"``: accuracy loss alone,
+    ``"warmstart"``: the phase-0 regression onto hand-made features).
 
     The name comes from the training recipe stored in the checkpoint.
 
@@ -47,9 +48,9 @@ def load_networks(paths):
                                     f"--loss {loss} --out {path} (or pass --checkpoint with other files)")
         net = FeatureSaliencyNet.load(path)
         recipe = read_checkpoint(path).get("train", {}).get("recipe", {})
-        if recipe.get("loss") not in ("full", "vo"):
-            raise ValueError(f"{path}: the checkpoint does not record its training loss (full or vo)")
-        name = {"full": "ours", "vo": "ours_vo"}[recipe["loss"]]
+        if recipe.get("loss") not in ("full", "vo", "warmstart"):
+            raise ValueError(f"{path}: the checkpoint does not record its training loss (full, vo or warmstart)")
+        name = {"full": "ours", "vo": "ours_vo", "warmstart": "warmstart"}[recipe["loss"]]
         if name in networks:
             raise ValueError(f"{path}: a second checkpoint trained with --loss {recipe['loss']}")
         networks[name] = net
@@ -85,6 +86,27 @@ def evenly_spaced(count, limit):
     if limit is None or limit >= count:
         return list(range(count))
     return sorted(set(np.linspace(0, count - 1, limit).round().astype(int).tolist()))
+
+
+@torch.no_grad()
+def network_accuracy(net, pairs, pair_ids, batch_size=16):
+    """``summarize`` (success rates, medians, AUC) of a network on the pairs ``pair_ids`` of a ``PairDataset``.
+
+    For the periodic validation of ``python -m tcref train --val-data``: the network in eval
+    mode (running BatchNorm statistics), on its own device, then back in its mode.
+    """
+    was_training, device = net.training, next(net.parameters()).device
+    net.eval()
+    t_m, r_deg = [], []
+    for start in range(0, len(pair_ids), batch_size):
+        items = [pairs[i] for i in pair_ids[start:start + batch_size]]
+        r, q = _collate([item["r"] for item in items]), _collate([item["q"] for item in items])
+        T, _, _ = baselines.network_pose(net, *(x.to(device) for x in (r["rgb"], r["depth"], r["K"], q["rgb"], q["K"])))
+        t, rot = pose_errors(T.cpu(), torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items]))
+        t_m += t.tolist()
+        r_deg += rot.tolist()
+    net.train(was_training)
+    return summarize(np.array(t_m), np.array(r_deg))
 
 
 def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=None, batch_size=16, progress=True):
@@ -249,7 +271,7 @@ def write_outputs(results, out):
     return paths
 
 
-DEFAULT_CHECKPOINTS = ("data_small/models/ours.pt", "data_small/models/ours_vo.pt")
+DEFAULT_CHECKPOINTS = ("data_small/models/warmstart.pt", "data_small/models/ours.pt", "data_small/models/ours_vo.pt")
 
 
 def configure_parser(parser):
@@ -259,7 +281,7 @@ def configure_parser(parser):
                         help="trained networks (default: " + " ".join(DEFAULT_CHECKPOINTS) + "); give the "
                              "flag alone for the classical methods only")
     parser.add_argument("--out", help="folder for results.json and the plots (default: DATA/results)")
-    parser.add_argument("--methods", help="comma-separated subset of identity,orb_pnp,sift_pnp,intensity,ours_vo,ours")
+    parser.add_argument("--methods", help="comma-separated subset of " + ",".join(baselines.NAMES))
     parser.add_argument("--max-pairs", type=int, help="evaluate this many test pairs, evenly spread (default: all)")
     parser.add_argument("--max-triplets", type=int, help="test triplets for the relative pose error (default: all)")
     parser.add_argument("--batch-size", type=int, default=16, help="pairs per batch (default: %(default)s)")

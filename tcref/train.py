@@ -57,6 +57,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DistributedSampler, default_collate
 from tqdm import tqdm
 
+from tcref import warmstart
 from tcref.align import align_pyramid
 from tcref.files import check_output, read_checkpoint, write_atomically
 from tcref.losses import total_loss
@@ -68,11 +69,17 @@ LR_INIT, LAMBDA_INIT = 1e-4, 10.0  # the first ("initialisation") epoch
 LR, LAMBDA = 1e-5, 1.0  # afterwards
 MAX_GRAD_NORM = 1.0  # gradients are rescaled to at most this norm (not in the paper; module docstring)
 LOG_FIELDS = ["step", "epoch", "lr", "lam", "total", "consistency_r0", "consistency_r1", "accuracy",
-              "final_consistency", "final_accuracy", "grad_norm", "skipped_steps", "elapsed_s"]
+              "final_consistency", "final_accuracy", "grad_norm", "skipped_steps", "elapsed_s",
+              "val_success@0.25", "val_median_t_m", "val_auc@1m"]  # val_*: on --val-data, every --val-every steps
 
 
-def schedule(step, steps_per_epoch):
-    """``(lr, lam)`` of optimizer step ``step`` (0-based): the initialisation epoch, then the rest."""
+def schedule(step, steps_per_epoch, loss="full"):
+    """``(lr, lam)`` of optimizer step ``step`` (0-based): the initialisation epoch, then the rest.
+
+    The warm start (``loss="warmstart"``, phase 0) has one learning rate, ``tcref.warmstart.LR``.
+    """
+    if loss == "warmstart":
+        return warmstart.LR, 0.0
     return (LR_INIT, LAMBDA_INIT) if step < steps_per_epoch else (LR, LAMBDA)
 
 
@@ -108,8 +115,15 @@ def triplet_losses(net, batch, loss="full", lam=1.0, iterations=ITERATIONS):
     """Eq. (final-loss) of a batch of triplets (:func:`align_triplet`, then ``total_loss``).
 
     Only ``T_r0_r1`` is read of the triplet's poses. Returns the dict of
-    ``tcref.losses.total_loss``, entries ``(B,)``.
+    ``tcref.losses.total_loss``, entries ``(B,)``. With ``loss="warmstart"`` it is the
+    regression of ``tcref.warmstart`` on the three images instead (no alignment, no pose):
+    ``{"total": (B,)}``, the mean over each triplet's images.
     """
+    if loss == "warmstart":
+        rgb = torch.cat([batch[f]["rgb"] for f in ("r0", "r1", "q")])  # (3B, 3, H, W)
+        B = batch["r0"]["rgb"].shape[0]
+        targets = warmstart.warmstart_targets(rgb)
+        return {"total": warmstart.warmstart_loss(*net(rgb), targets).view(3, B).mean(0)}
     return total_loss(batch["T_r0_r1"], *align_triplet(net, batch, loss, iterations), lam=lam)
 
 
@@ -184,7 +198,8 @@ def configure_parser(parser):
     parser.add_argument("--data", default="data_small", help="dataset root (default: %(default)s)")
     parser.add_argument("--out", required=True, help="checkpoint to write, e.g. data_small/models/ours.pt")
     parser.add_argument("--log", help="CSV log of every term per step (default: --out with .csv)")
-    parser.add_argument("--loss", choices=["full", "vo"], default="full", help="full: Ours; vo: Ours (VO)")
+    parser.add_argument("--loss", choices=["full", "vo", "warmstart"], default="full",
+                        help="full: Ours; vo: Ours (VO); warmstart: phase 0, regression onto hand-made features")
     parser.add_argument("--steps", type=int, help="optimizer steps in all (default: 2 epochs)")
     parser.add_argument("--epoch-triplets", type=int, help="triplets of the initialisation epoch (default: all; "
                         "0: none, every step at the later learning rate and lambda)")
@@ -199,6 +214,10 @@ def configure_parser(parser):
     parser.add_argument("--checkpoint-every", type=int, default=10, help="steps between checkpoints")
     parser.add_argument("--max-minutes", type=float, help="stop (and checkpoint) after this wall time")
     parser.add_argument("--resume", action="store_true", help="continue from --out")
+    parser.add_argument("--val-data", metavar="DIR", help="a validation town (python -m tcref make-data --seed N "
+                        "--out DIR): its test pairs are relocalized every --val-every steps and logged (val_*)")
+    parser.add_argument("--val-every", type=int, default=25, help="steps between validations (default: %(default)s)")
+    parser.add_argument("--val-pairs", type=int, default=48, help="validation pairs, evenly spread (default: %(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -293,6 +312,21 @@ def _train(args, device, rank, world, dataset):
                              "train": {"recipe": recipe, "progress": dict(progress),
                                        "optimizer": None if finished else optimizer.state_dict()}}, args.out)
 
+    validation = None
+    if args.val_data and rank == 0:
+        from tcref.data import PairDataset
+        from tcref.evaluate import evenly_spaced, network_accuracy
+
+        if args.val_every < 1 or args.val_pairs < 1:
+            raise ValueError("--val-every and --val-pairs: expected positive integers")
+        val_pairs = PairDataset(args.val_data, "test")
+        val_ids = evenly_spaced(len(val_pairs), args.val_pairs)
+
+        def validation():
+            scores = network_accuracy(net, val_pairs, val_ids)
+            return {"val_success@0.25": scores["success@0.25"], "val_median_t_m": scores["median_t_m"],
+                    "val_auc@1m": scores["auc@1m"]}
+
     log_rows = []
     if rank == 0:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -309,7 +343,7 @@ def _train(args, device, rank, world, dataset):
     net.train()
     while progress["step"] < steps:
         step = progress["step"]
-        lr, lam = schedule(step, steps_per_epoch)
+        lr, lam = schedule(step, steps_per_epoch, args.loss)
         for group in optimizer.param_groups:
             group["lr"] = lr
         indices = stream_indices(sampler, step * accumulation * args.micro_batch, accumulation * args.micro_batch)
@@ -326,12 +360,15 @@ def _train(args, device, rank, world, dataset):
                                          and time.perf_counter() - session_start > 60 * args.max_minutes))
         if world > 1:
             dist.broadcast(out_of_time, 0)  # every process stops at the same step
+        finished = progress["step"] == steps
+        if validation and (finished or progress["step"] % args.val_every == 0):
+            row.update(validation())
+            bar.set_postfix_str(f"val@0.25 {row['val_success@0.25']:.3f}")
         if rank == 0:
             with open(log_path, "a", newline="") as f:
                 csv.DictWriter(f, LOG_FIELDS).writerow(row)
             bar.set_postfix(loss=f"{stats['total']:.3f}", skipped=progress["skipped_steps"])
             bar.update()
-        finished = progress["step"] == steps
         if finished or out_of_time.item() or progress["step"] % args.checkpoint_every == 0:
             save(finished)
         if out_of_time.item() and not finished:

@@ -219,3 +219,30 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
     assert "manifest.json" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path / "net.pt"), "--device", "tpu"]) == 2
     assert "--device" in capsys.readouterr().err
+
+
+def test_warm_start_regresses_onto_the_handmade_features(tmp_path):
+    """Phase 0: the regression of tcref.warmstart falls, at its own learning rate, and a
+    network that outputs exactly the targets has zero loss."""
+    from tcref import warmstart
+
+    _, log = run_main(tmp_path, PlaneTriplets(16), "--loss", "warmstart", "--micro-batch", "4",
+                      "--epoch-triplets", "0", "--steps", "6")
+    total = [float(row["total"]) for row in log]
+    assert {float(row["lr"]) for row in log} == {warmstart.LR} and total[-1] < 0.9 * total[0], total
+    rgb = PlaneTriplets(2)[0]["q"]["rgb"][None]
+    targets = warmstart.warmstart_targets(rgb)
+    perfect = [torch.cat([t, torch.full_like(t[:, :1], warmstart.OTHER_CHANNELS).expand(-1, 13, -1, -1)], 1)
+               for t in targets]
+    saliency = [torch.full_like(t[:, :1], warmstart.SALIENCY) for t in targets]
+    assert warmstart.warmstart_loss(perfect, saliency, targets).abs().max() < 1e-12
+    assert warmstart.warmstart_loss([p + 0.1 for p in perfect], saliency, targets).min() > 0.01
+
+
+def test_periodic_validation_is_logged(tmp_path):
+    """--val-data relocalizes that town's test pairs every --val-every steps and at the end."""
+    _, log = run_main(tmp_path, PlaneTriplets(24), "--val-data", str(DATA), "--val-every", "2", "--val-pairs", "2")
+    filled = [row["step"] for row in log if row["val_success@0.25"] != ""]
+    assert filled == ["1", "2"]  # after steps 2 and 3 (0-based step 1; the last)
+    assert all(0 <= float(row["val_success@0.25"]) <= 1 and float(row["val_median_t_m"]) > 0
+               for row in log if row["step"] in filled)
