@@ -32,13 +32,14 @@ def test_a_file_that_is_not_a_checkpoint(tmp_path, capsys, monkeypatch, kind):
     if kind != "folder":  # (a folder as --out is a test below)
         assert cli.main(["train", "--data", DATA, "--out", str(path), "--resume"]) == 2
         one_line_error(capsys, path, "expected")
-    bundled = tmp_path / "bundled"
+    bundled = tmp_path / "bundled"  # the demo's data, with every bundled checkpoint replaced
     (bundled / "models").mkdir(parents=True)
     (bundled / "manifest.json").write_text("{}")
-    path.rename(bundled / "models" / "ours.pt")
+    for name in {p.name for p in BUNDLED.parent.glob("*.pt")} | {"warmstart.pt"}:  # (the warm start's, to come)
+        not_a_checkpoint(bundled / "models", kind, name)
     monkeypatch.setattr(demo, "bundled_root", lambda: bundled)
     assert cli.main(["demo", "--out", str(tmp_path / "demo_out")]) == 2
-    one_line_error(capsys, "ours.pt", "expected")
+    one_line_error(capsys, bundled / "models", "expected")
 
 
 def test_resume_with_nothing_to_resume_says_how_to_start(tmp_path, capsys):

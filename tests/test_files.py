@@ -12,9 +12,9 @@ BUNDLED = Path(__file__).resolve().parents[1] / "data_small" / "models" / "ours.
 NOT_CHECKPOINTS = ("text", "truncated", "empty", "folder", "tensor")
 
 
-def not_a_checkpoint(tmp_path, kind):
+def not_a_checkpoint(tmp_path, kind, name=None):
     """A path that a user might pass where a checkpoint is expected, of one kind of wrong."""
-    path = tmp_path / f"{kind}.pt"
+    path = tmp_path / (name or f"{kind}.pt")
     if kind == "text":
         path.write_text("# tcref\n\nA readable, tested reference implementation.\n")
     elif kind == "truncated":  # a real checkpoint, cut short (an interrupted copy)
