@@ -36,7 +36,8 @@ and counted: no optimizer update, and the BatchNorm running statistics of the st
 are restored, so a bad batch never changes the model. Checkpoints are written
 atomically (``tcref.files.write_atomically``) every ``--checkpoint-every`` steps and at
 the end; ``--resume`` continues from the last one and gives the parameters an
-uninterrupted run would have had (same data order, same optimizer state). A finished
+uninterrupted run would have had (same data order, same optimizer state); ``--resume
+--steps N`` of a run stopped at step ``N`` finishes it there. A finished
 checkpoint keeps only the network (no optimizer state), to stay small.
 
 **Processes.** Under ``torchrun --nproc_per_node N -m tcref train`` the network is
@@ -300,6 +301,8 @@ def _train(args, device, rank, world, dataset):
         net.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["train"]["optimizer"])
         progress = checkpoint["train"]["progress"]
+        if progress["step"] > steps:
+            raise ValueError(f"--steps {steps}: {args.out} is already at step {progress['step']}")
     model = net
     if world > 1:
         model = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None,
@@ -341,6 +344,8 @@ def _train(args, device, rank, world, dataset):
     session_start = time.perf_counter()  # --max-minutes counts this run only
     bar = tqdm(total=steps, initial=progress["step"], disable=args.quiet or rank != 0, unit="step")
     net.train()
+    if progress["step"] == steps:  # --resume --steps N of a run stopped at step N: finish it as it is
+        save(finished=True)
     while progress["step"] < steps:
         step = progress["step"]
         lr, lam = schedule(step, steps_per_epoch, args.loss)

@@ -246,3 +246,14 @@ def test_periodic_validation_is_logged(tmp_path):
     assert filled == ["1", "2"]  # after steps 2 and 3 (0-based step 1; the last)
     assert all(0 <= float(row["val_success@0.25"]) <= 1 and float(row["val_median_t_m"]) > 0
                for row in log if row["step"] in filled)
+
+
+def test_resume_with_the_steps_done_finishes_the_run_there(tmp_path):
+    dataset = PlaneTriplets(24)
+    interrupted, _ = run_main(tmp_path, dataset, "--max-minutes", "0")  # stops after one step
+    finished, log = run_main(tmp_path, dataset, "--resume", "--steps", "1")
+    assert finished["train"]["optimizer"] is None and finished["train"]["progress"]["step"] == 1 and len(log) == 1
+    for key, value in interrupted["model"].items():
+        assert torch.equal(value, finished["model"][key]), key
+    with pytest.raises(ValueError, match="finished"):
+        run_main(tmp_path, dataset, "--resume", "--steps", "1")  # no optimizer state kept
