@@ -53,49 +53,93 @@ def figure_cumulative(results, title=None):
     return figure
 
 
-def figure_cumulative_grid(results, columns=4):
-    """One panel per unordered condition pair (as the paper's Fig. translation-error-plot)."""
+MIN_PANEL_PAIRS = 6  # a condition pair with fewer test pairs gets no panel of its own
+
+
+def cumulative_groups(results, min_pairs=MIN_PANEL_PAIRS):
+    """The panels of :func:`figure_cumulative_grid`: ``[(title, mask (N,) bool)]`` and the pairs left out.
+
+    Every same-condition pair (``"sunny/sunny"``, ...) goes into one panel, as they are few
+    and alike; a pair of different conditions gets its own panel if it has at least
+    ``min_pairs`` test pairs.
+
+    Returns:
+        panels: list of ``(title, mask)``, masks over ``results["per_pair"]``.
+        left_out: ``{"night/snow": n, ...}``, the cross-condition pairs with too few pairs.
+    """
     per_pair = results["per_pair"]
     order = condition_order(per_pair["condition_r"] + per_pair["condition_q"])
     keys = np.array([condition_pair(a, b, order) for a, b in zip(per_pair["condition_r"], per_pair["condition_q"])])
-    groups = list(results["by_condition"])
-    rows = math.ceil(len(groups) / columns)
+    same = np.array([a == b for a, b in zip(per_pair["condition_r"], per_pair["condition_q"])])
+    panels = [(f"same condition ({same.sum()})", same)] if same.any() else []
+    left_out = {}
+    for key in sorted(set(keys[~same]), key=lambda k: [order.index(c) for c in k.split("/")]):
+        mask = keys == key
+        if mask.sum() >= min_pairs:
+            panels.append((f"{key.replace('/', ' – ')} ({mask.sum()})", mask))
+        else:
+            left_out[key] = int(mask.sum())
+    return panels, left_out
+
+
+def figure_cumulative_grid(results, columns=4, min_pairs=MIN_PANEL_PAIRS):
+    """One panel per unordered pair of different conditions (as the paper's Fig. translation-error-plot),
+    one for all same-condition pairs; pairs with fewer than ``min_pairs`` test pairs are named, not drawn
+    (:func:`cumulative_groups`). The legend takes the first unused panel, or the bottom margin."""
+    panels, left_out = cumulative_groups(results, min_pairs)
+    rows = math.ceil((len(panels) + 1) / columns)  # + 1: a panel for the legend
     figure, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), squeeze=False,
                                 sharex=True, sharey=True)
-    for ax, key in zip(axes.flat, groups):
-        mask = keys == key
-        plot_cumulative(ax, _per_pair(results, mask), f"{key.replace('/', ' – ')} ({mask.sum()})")
+    for ax, (title, mask) in zip(axes.flat, panels):
+        plot_cumulative(ax, _per_pair(results, mask), title)
         ax.label_outer()
-    for ax in axes.flat[len(groups):]:
+    spare = list(axes.flat[len(panels):])
+    for ax in spare:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    figure.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8)
-    figure.suptitle("Cumulative relocalization accuracy per pair of conditions (reference and query, either way)")
-    figure.tight_layout(rect=(0, 0.05, 1, 1))
+    spare[0].legend(handles, labels, loc="center", fontsize=9, title="method")
+    title = "Cumulative relocalization accuracy per pair of conditions (reference and query, either way)"
+    if left_out:
+        title += "\nnot drawn, fewer than {} pairs: {}".format(
+            min_pairs, ", ".join(f"{k.replace('/', ' – ')} ({n})" for k, n in left_out.items()))
+    figure.suptitle(title)
+    figure.tight_layout()
     return figure
 
 
-def figure_relative_pose_error(results, methods=("ours_vo", "ours")):
-    """Matrices of the median relative pose error: rows query condition, columns reference condition."""
+def figure_relative_pose_error(results, methods=("identity", "ours_vo", "ours")):
+    """Matrices of the median relative pose error: rows query condition, columns reference condition.
+
+    Each cell shows the median (m) and, below it, the number of test triplets it is over. The
+    identity's relative pose error is the references' own distance :math:`\\lVert t(\\hat T_{r_0,r_1}) \\rVert`:
+    a method whose loop closes no better than that has learned nothing about the query.
+    """
     rpe = results["relative_pose_error"]
     methods = [m for m in methods if m in rpe["methods"] and rpe["methods"][m]["median_m"] is not None]
     conditions = rpe["conditions"]
+    per_triplet = results["per_triplet"]
+    rows, columns = np.asarray(per_triplet["condition_q"]), np.asarray(per_triplet["condition_r"])
+    counts = np.array([[((rows == a) & (columns == b)).sum() for b in conditions] for a in conditions])
     matrices = {m: np.array([[np.nan if v is None else v for v in row] for row in rpe["methods"][m]["matrix"]])
                 for m in methods}
     top = max([np.nanmax(a) for a in matrices.values() if np.isfinite(a).any()] + [1e-3])
-    figure, axes = plt.subplots(1, max(len(methods), 1), figsize=(4.6 * max(len(methods), 1), 4.2), squeeze=False)
+    figure, axes = plt.subplots(1, max(len(methods), 1), figsize=(4.4 * max(len(methods), 1), 4.6), squeeze=False,
+                               layout="constrained")
     for ax, m in zip(axes[0], methods):
         image = ax.imshow(matrices[m], vmin=0, vmax=top, cmap="magma_r")
         for (i, j), v in np.ndenumerate(matrices[m]):
             if np.isfinite(v):
-                ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=7,
+                ax.text(j, i, f"{v:.2f}\n{counts[i, j]}", ha="center", va="center", fontsize=6.5, linespacing=1.1,
                         color="white" if v > 0.6 * top else "black")
         ax.set(xticks=range(len(conditions)), yticks=range(len(conditions)), xlabel="reference condition",
                ylabel="query condition", title=f"{NAMES.get(m, m)}: median {rpe['methods'][m]['median_m']:.3f} m")
         ax.set_xticklabels(conditions, rotation=45, ha="right")
         ax.set_yticklabels(conditions)
-        figure.colorbar(image, ax=ax, label="median relative pose error (m)", shrink=0.8)
-    figure.tight_layout()
+        ax.label_outer()
+    if methods:
+        figure.colorbar(image, ax=axes[0].tolist(), label="median relative pose error (m)", shrink=0.8)
+    figure.get_layout_engine().set(rect=(0, 0, 1, 0.93))  # room for the title
+    figure.suptitle("Relative pose error per pair of conditions; each cell: the median (m), below it the number of triplets")
     return figure
 
 
@@ -110,16 +154,16 @@ def plot_relative_saliency(ax, mean, std, title=""):
         ax.errorbar(x, m, yerr=s, fmt="o", capsize=2, color=LEVEL_COLOURS[level], label=f"level {level}")
     ax.axhline(1.0, color="0.5", lw=1, zorder=0)
     ax.set_xticks(range(len(classes)))
-    ax.set_xticklabels(classes)
+    ax.set_xticklabels([c.replace("_", "\n") for c in classes])  # "road\nmarking": no label runs into the next
     ax.set(ylabel="relative saliency weight", title=title)
-    ax.legend(fontsize=8, ncol=4)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: the error bars stay visible
     ax.grid(alpha=0.3, axis="y")
 
 
 def figure_relative_saliency(results, method=None):
     """The paper's Fig. relative-saliency-plot for one network (default: the one of ``results``)."""
     method = method or results.get("relative_saliency_method")
-    figure, ax = plt.subplots(figsize=(8, 3.8))
+    figure, ax = plt.subplots(figsize=(9, 3.8))
     entry = results["relative_saliency_by_method"][method]
     plot_relative_saliency(ax, entry["mean"], entry["std"],
                            f"Relative saliency weight per class and level, {NAMES.get(method, method)}")

@@ -115,7 +115,7 @@ def save_checkpoint(path, loss):
 def test_benchmark_on_exact_pairs(fake_data):
     networks = evaluate.load_networks([save_checkpoint(fake_data / "a.pt", "vo")])
     results = evaluate.run_benchmark(fake_data, networks, batch_size=2, progress=False)
-    assert list(results["methods"]) == ["identity", "orb_pnp", "sift_pnp", "intensity", "ours_vo"]
+    assert list(results["methods"]) == ["identity", "orb_pnp", "sift_pnp", "intensity", "handcrafted", "ours_vo"]
     assert results["pairs"] == 3 and results["triplets"] == 2
     intensity = results["methods"]["intensity"]
     assert intensity["success@0.1"] == 1.0 and intensity["median_t_m"] < 0.05  # exact pairs (up to the standardization)
@@ -131,6 +131,25 @@ def test_benchmark_on_exact_pairs(fake_data):
     assert set(results["relative_saliency"]) == {"car", "person", "building"}
     assert results["relative_saliency_method"] == "ours_vo"
     assert results["relative_saliency_by_method"]["ours_vo"]["images"]["car"] == 6  # 3 r + 3 q frames
+
+
+def test_figure_panels_merge_same_condition_and_name_small_groups(fake_data):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from tcref import viz
+
+    results = evaluate.run_benchmark(fake_data, {}, methods=["identity"], progress=False)
+    panels, left_out = viz.cumulative_groups(results, min_pairs=1)
+    assert [title for title, _ in panels] == ["same condition (1)", "sunny – night (1)", "sunny – snow (1)"]
+    assert [mask.tolist() for _, mask in panels] == [[True, False, False], [False, True, False], [False, False, True]]
+    assert left_out == {}
+    panels, left_out = viz.cumulative_groups(results, min_pairs=2)
+    assert [title for title, _ in panels] == ["same condition (1)"] and left_out == {"sunny/night": 1, "sunny/snow": 1}
+    figure = viz.figure_relative_pose_error(results, methods=("identity",))
+    cells = [text.get_text() for text in figure.axes[0].texts]
+    assert cells == [f"{results['relative_pose_error']['methods']['identity']['matrix'][1][0]:.2f}\n2"]  # 2 triplets
+    viz.close(figure)
 
 
 def test_cli_writes_results_and_plots(fake_data, capsys):
