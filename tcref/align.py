@@ -6,7 +6,7 @@ camera relative to the reference,
 .. math::
     T_{q,r} = \arg\min_{T} \sum_{u \in I_r} S_r(u)\, S_q(u')\,
               \big\lVert F_q(u') - F_r(u) \big\rVert_\gamma,
-    \qquad u' = \pi\big(K_q\, T\, \pi^{-1}(u, D_r(u))\big),
+    \qquad u' = \pi_{K_q}\big(T\, \pi_{K_r}^{-1}(u, D_r(u))\big),
 
 with features :math:`F` ``(B, C, H, W)``, saliency :math:`S` ``(B, 1, H, W)``, the
 reference depth :math:`D_r` and the Huber norm of ``tcref.robust``. Conventions are
@@ -14,17 +14,17 @@ those of ``tcref.se3`` (``T_q_r`` maps reference-frame points to the query frame
 twists translation first), ``tcref.camera`` and ``tcref.warp``.
 
 **Inverse compositional Gauss-Newton** (Baker & Matthews 2004; a simplified Lv et al.
-2019). Write :math:`p_u = \pi^{-1}(u, D_r(u))` and :math:`r_u(T) = F_q(\pi(K_q T p_u)) -
+2019). Write :math:`p_u = \pi_{K_r}^{-1}(u, D_r(u))` and :math:`r_u(T) = F_q(\pi_{K_q}(T p_u)) -
 F_r(u)`. Instead of perturbing the query side, perturb the *reference* point,
 :math:`p_u \to \exp(\delta)\, p_u`, and ask for the :math:`\delta` that makes the
 reference look like the current warp of the query:
 
 .. math::
-    F_r\big(\pi(K_r \exp(\delta)\, p_u)\big) \approx F_q\big(\pi(K_q T p_u)\big).
+    F_r\big(\pi_{K_r}(\exp(\delta)\, p_u)\big) \approx F_q\big(\pi_{K_q}(T p_u)\big).
 
 Linearising the left side at :math:`\delta = 0`,
 :math:`F_r(u) + J_u \delta` with
-:math:`J_u = \nabla F_r(u)\, \partial\pi(K_r \exp(\delta) p_u)/\partial\delta|_0`
+:math:`J_u = \nabla F_r(u)\, \partial\pi_{K_r}(\exp(\delta) p_u)/\partial\delta|_0`
 (``(C, 6)``, ``tcref.warp.J_warp``), gives the weighted least-squares problem
 :math:`\min_\delta \sum_u w_u \lVert J_u \delta - r_u \rVert^2`, whose solution is
 
@@ -158,8 +158,8 @@ def reference_jacobian(F_r, D_r, K_r):
     r"""The Jacobian of the warped reference features with respect to the twist, :math:`J_u`.
 
     .. math::
-        J_u = \frac{\partial F_r(\pi(K_r \exp(\delta) p_u))}{\partial \delta}\Big|_{\delta=0}
-            = \nabla F_r(u)\; J_\pi(p_u) \begin{bmatrix} I & -[p_u]_\times \end{bmatrix},
+        J_u = \frac{\partial F_r(\pi_{K_r}(\exp(\delta) p_u))}{\partial \delta}\Big|_{\delta=0}
+            = \nabla F_r(u)\; J_{\pi_{K_r}}(p_u) \begin{bmatrix} I & -[p_u]_\times \end{bmatrix},
 
     with :math:`\nabla F_r` ``(C, 2)`` by central differences (module docstring) and 0
     where the depth is invalid.

@@ -83,8 +83,8 @@ def pnp_pose(rgb_r, depth_r, K_r, rgb_q, K_q, detector="orb"):
     r"""One pair by keypoints + PnP-RANSAC with the reference depth.
 
     Each matched reference keypoint :math:`u` (rounded to its pixel) with valid depth
-    becomes :math:`p = \pi^{-1}(u, D_r(u))`, a 3D point in the reference frame; its match
-    :math:`u'` in the query is its image, :math:`u' = \pi(K_q T_{q,r} p)`, which is the
+    becomes :math:`p = \pi_{K_r}^{-1}(u, D_r(u))`, a 3D point in the reference frame; its match
+    :math:`u'` in the query is its image, :math:`u' = \pi_{K_q}(T_{q,r} p)`, which is the
     problem ``cv2.solvePnPRansac`` solves (EPnP inside RANSAC, then Levenberg-Marquardt
     on the inliers). ``cv2.setRNGSeed(0)`` makes RANSAC repeatable.
 

@@ -12,8 +12,14 @@ Conventions:
   edge, at :math:`-\tfrac12`, stays at the edge). Level 0 is the finest.
 
 .. math::
-    \pi(p) = \begin{bmatrix} f_x\, x/z + c_x \\ f_y\, y/z + c_y \end{bmatrix},
-    \qquad \pi^{-1}(u, d) = d\, K^{-1} \begin{bmatrix} u \\ 1 \end{bmatrix}.
+    \pi_K(p) = \begin{bmatrix} f_x\, x/z + c_x \\ f_y\, y/z + c_y \end{bmatrix},
+    \qquad \pi_K^{-1}(u, d) = d\, K^{-1} \begin{bmatrix} u \\ 1 \end{bmatrix},
+    \qquad J_{\pi_K}(p) = \frac{\partial \pi_K}{\partial p}
+        = \begin{bmatrix} f_x/z & 0 & -f_x x/z^2 \\ 0 & f_y/z & -f_y y/z^2 \end{bmatrix},
+
+for :math:`p = (x, y, z)`: the subscript is the camera whose intrinsics :math:`K` they use
+(once, inside :math:`\pi_K`), so the warp of the paper reads
+:math:`u' = \pi_{K_q}(T_{q,r}\, \pi_{K_r}^{-1}(u, D_r(u)))`.
 """
 
 import torch
@@ -31,7 +37,7 @@ def _fxfycxcy(K):
 
 
 def project(p, K):
-    r"""Project camera-frame points to pixels, :math:`u = \pi(K p)`.
+    r"""Project camera-frame points to pixels, :math:`u = \pi_K(p)`.
 
     Args:
         p: ``(..., N, 3)`` points in the camera frame (metres).
@@ -81,7 +87,7 @@ def pixel_grid(height, width, dtype=torch.float32, device=None):
 
 
 def backproject(depth, K):
-    r"""Lift every pixel to 3D, :math:`p = \pi^{-1}(u, D(u)) = D(u)\, K^{-1} [u; 1]`.
+    r"""Lift every pixel to 3D, :math:`p = \pi_K^{-1}(u, D(u)) = D(u)\, K^{-1} [u; 1]`.
 
     Args:
         depth: ``(B, 1, H, W)`` depth along the optical axis (metres, 0 = invalid;

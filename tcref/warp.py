@@ -3,7 +3,7 @@ r"""Warping reference pixels into the query image, and bilinear sampling.
 Every reference pixel :math:`u` with depth :math:`D_r(u)` lands in the query at
 
 .. math::
-    u' = \pi\big(K_q\, T_{q,r}\, \pi^{-1}(u, D_r(u))\big),
+    u' = \pi_{K_q}\big(T_{q,r}\, \pi_{K_r}^{-1}(u, D_r(u))\big),
 
 the map of Eq. (photometric-error) of the paper. Pixel coordinates follow
 ``tcref.camera`` (pixel centres at integers, ``(x, y)`` order). A warped pixel is
@@ -24,7 +24,7 @@ INSIDE_TOLERANCE = 1e-4
 
 
 def warp_coords(depth_r, K_r, K_q, T_q_r):
-    r"""Where each reference pixel lands in the query: :math:`u' = \pi(K_q T_{q,r} \pi^{-1}(u, D_r(u)))`.
+    r"""Where each reference pixel lands in the query: :math:`u' = \pi_{K_q}(T_{q,r} \pi_{K_r}^{-1}(u, D_r(u)))`.
 
     Args:
         depth_r: ``(B, 1, H, W)`` reference depth (metres, 0 = invalid).
@@ -81,13 +81,13 @@ def sample(image, uv):
 def J_warp(p, K):
     r"""The Jacobian of a pixel with respect to a twist applied to its point.
 
-    For :math:`u(\delta) = \pi(K \exp(\delta)\, p)`, with
+    For :math:`u(\delta) = \pi_K(\exp(\delta)\, p)`, with
     :math:`\exp(\delta) p \approx p + \rho + \omega \times p` for
     :math:`\delta = (\rho, \omega)`:
 
     .. math::
         \frac{\partial u}{\partial \delta}\Big|_{\delta = 0}
-            = J_\pi(p) \begin{bmatrix} I_3 & -[p]_\times \end{bmatrix}.
+            = J_{\pi_K}(p) \begin{bmatrix} I_3 & -[p]_\times \end{bmatrix}.
 
     Inverse-compositional alignment (``tcref.align``) evaluates it once, at the
     reference points.
