@@ -75,28 +75,28 @@ shortened to that (:func:`limit_step`): a linearisation is never valid that far,
 nearly textureless system (early in training) would otherwise throw the pose
 kilometres away in one step. For a step of a well-posed system it never binds.
 
+**Where the code is.** This module holds the public API, the pyramids and the checks;
+the arithmetic of a level and of one iteration is in ``tcref.gauss_newton``, and
+``tcref.unrolled`` differentiates a level's unrolled iterations with an analytic backward
+pass (one ``torch.autograd.Function``), the same gradients as autograd through the plain
+iteration at a fraction of its cost. ``tcref.bench.straightforward_align`` is the plain
+reference both are tested against.
+
 **Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting
 from the last estimate of the coarser one; intrinsics from
 ``tcref.camera.scale_intrinsics``, depth from :func:`depth_pyramid`.
 """
 
-import functools
-
 import torch
 import torch.nn.functional as F
 
-from tcref import camera, se3, warp
+from tcref import camera, unrolled, warp
 from tcref.checks import check_batch, check_image, check_tensor
-from tcref.robust import huber, huber_weight
-
-_ROW, _COLUMN = torch.triu_indices(6, 6)  # (21,) each: the distinct entries of a symmetric 6x6 block
-_UPPER = 6 * _ROW + _COLUMN  # (21,) their positions in the row-major 36
-_SYMMETRIC = torch.zeros(6, 6, dtype=torch.long)  # (6, 6): each entry's position among the 21
-_SYMMETRIC[_ROW, _COLUMN] = _SYMMETRIC[_COLUMN, _ROW] = torch.arange(21)
+from tcref.gauss_newton import (DAMPING, MAX_STEP, jacobian_factors, limit_step, prepare_level,  # noqa: F401
+                                solve, step_metric)
+from tcref.robust import huber
 
 GAMMA = 0.1  # Huber threshold, in feature units (intensity in [0, 1] for raw images)
-DAMPING = 1e-6  # relative damping of the 6x6 solve, lambda = DAMPING tr(H) / 6 (see solve)
-MAX_STEP = 0.25  # a step may move the reference pixels by this fraction of the image size, RMS (see limit_step)
 
 
 def image_pyramid(image, levels=4):
@@ -143,17 +143,6 @@ def depth_pyramid(depth, levels=4):
     return pyramid
 
 
-def _jacobian_factors(F_r, D_r, K_r):
-    """The two factors of :math:`J_u`: image gradients ``(B, 2, C, N)`` (x, y) and the
-    pixel Jacobian of the warp ``(B, 2, 6, N)`` (finite, but meaningless where the depth
-    is invalid)."""
-    B, C, H, W = F_r.shape
-    gradient_y, gradient_x = torch.gradient(F_r, dim=(2, 3))  # each (B, C, H, W)
-    gradient = torch.stack([gradient_x, gradient_y], 1).reshape(B, 2, C, H * W)  # (B, 2, C, N)
-    J_pixel = warp.J_warp(camera.backproject(D_r, K_r), K_r)  # (B, N, 2, 6)
-    return gradient, J_pixel.permute(0, 2, 3, 1).contiguous()  # (B, 2, C, N), (B, 2, 6, N)
-
-
 def reference_jacobian(F_r, D_r, K_r):
     r"""The Jacobian of the warped reference features with respect to the twist, :math:`J_u`.
 
@@ -172,95 +161,9 @@ def reference_jacobian(F_r, D_r, K_r):
     Returns:
         ``(B, H*W, C, 6)``, row-major pixel order.
     """
-    gradient, J_pixel = _jacobian_factors(F_r, D_r, K_r)
+    gradient, J_pixel = jacobian_factors(F_r, D_r, K_r)
     J = torch.einsum("bacn,bakn->bnck", gradient, J_pixel)  # (B, N, C, 6)
     return J * (D_r.reshape(D_r.shape[0], -1, 1, 1) > 0)
-
-
-def solve(H, g):
-    r"""The Gauss-Newton step :math:`\delta = H^{-1} g`, safe for degenerate systems.
-
-    Solves :math:`(H + \lambda I)\,\delta = g` with :math:`\lambda = \epsilon\,\mathrm{tr}(H)/6`,
-    :math:`\epsilon` = ``DAMPING`` = :math:`10^{-6}`: a documented deviation from pure
-    Gauss-Newton, which changes a well-conditioned step by about :math:`\epsilon\,
-    \mathrm{cond}(H)` of itself. A rank-deficient :math:`H` gets the minimum-norm step (it
-    moves only the observable directions: :math:`g` lies in the range of :math:`H`). An
-    empty system (:math:`\mathrm{tr}(H) = 0`: no weight, no texture, no valid depth, hence
-    :math:`g = 0`) gives :math:`\delta = 0` with zero gradient (the derivative of an empty
-    system's step is undefined), and a step that is not finite (from a non-finite
-    :math:`H` or :math:`g`) is replaced by :math:`\delta = 0`. Differentiable; never raises.
-
-    Args:
-        H: ``(B, 6, 6)`` symmetric positive semi-definite.
-        g: ``(B, 6)``.
-
-    Returns:
-        ``(B, 6)``.
-    """
-    eye = _constants(H.dtype, H.device)[0]
-    trace = H.diagonal(dim1=1, dim2=2).sum(1, keepdim=True)  # (B, 1)
-    filled = trace > 0  # (B, 1): False for empty systems, and for a NaN trace
-    # The "double where": an empty system solves I delta = 0, with zero gradient.
-    H = torch.where(filled[..., None], torch.addcmul(H, trace[..., None], eye, value=DAMPING / 6), eye)
-    delta = torch.linalg.solve_ex(H, g * filled)[0]  # (B, 6); never raises
-    return torch.where(torch.isfinite(delta.sum(1, keepdim=True)), delta, 0.0)
-
-
-def step_metric(J_pixel, D_r):
-    r"""The mean squared pixel motion of a step, as a quadratic form: :math:`\delta^\top M \delta`.
-
-    :math:`M = \frac{1}{|V|} \sum_{u \in V} J_{\text{pixel}}(p_u)^\top J_{\text{pixel}}(p_u)`
-    over the pixels :math:`V` with valid depth, so that :math:`\delta^\top M \delta` is the
-    mean of :math:`\lVert J_{\text{pixel}}\, \delta \rVert^2`, the squared motion (pixels²)
-    that the step would give them to first order.
-
-    Args:
-        J_pixel: ``(B, 2, 6, N)`` the pixel Jacobian of the warp of every reference pixel.
-        D_r: ``(B, 1, H, W)`` reference depth (metres, 0 = invalid), ``H W = N``.
-
-    Returns:
-        ``(B, 6, 6)``.
-    """
-    valid = (D_r > 0).reshape(D_r.shape[0], 1, 1, -1).to(J_pixel.dtype)  # (B, 1, 1, N)
-    J_valid = J_pixel * valid  # (B, 2, 6, N)
-    count = valid.sum((1, 2, 3)).clamp(min=1)[:, None, None]  # (B, 1, 1)
-    return torch.einsum("bakn,baln->bkl", J_valid, J_valid) / count
-
-
-def limit_step(delta, metric, max_pixels):
-    r"""Shorten a step that would move the pixels by more than ``max_pixels`` (RMS): a trust region.
-
-    :math:`\delta \leftarrow \delta \,/\, \max\big(1, \sqrt{\delta^\top M \delta}\,/\,d_{\max}\big)`,
-    with :math:`M` from :func:`step_metric`. A deviation from pure Gauss-Newton that only
-    binds for steps no linearisation can justify (a quarter of the image, ``MAX_STEP``),
-    as a nearly textureless system gives. Differentiable, and finite at :math:`\delta = 0`.
-
-    Args:
-        delta: ``(B, 6)``.
-        metric: ``(B, 6, 6)``.
-        max_pixels: the largest RMS pixel motion of one step.
-
-    Returns:
-        ``(B, 6)``.
-    """
-    squared = (delta * (metric @ delta[..., None])[..., 0]).sum(-1, keepdim=True)  # (B, 1) pixels^2
-    return delta * torch.rsqrt((squared / max_pixels ** 2).clamp(min=1))
-
-
-@functools.cache
-def _constants(dtype, device):
-    r"""``I`` ``(6, 6)`` and the basis of :math:`\mathfrak{se}(3)` ``(6, 16)`` (``xi @ G`` is
-    ``hat(xi)`` flattened), made once per dtype and device, never as inference tensors."""
-    with torch.inference_mode(False):
-        eye = torch.eye(6, dtype=dtype, device=device)
-        return eye, se3.hat(eye).reshape(6, 16)
-
-
-def _exp(xi):
-    r"""``tcref.se3.exp`` in one call: :math:`\exp(\xi)` is the matrix exponential of
-    :math:`\xi^\wedge` (``torch.linalg.matrix_exp``, about 3× faster here than the closed
-    form's many small operations, which every iteration would pay)."""
-    return torch.linalg.matrix_exp((xi @ _constants(xi.dtype, xi.device)[1]).reshape(-1, 4, 4))
 
 
 def _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
@@ -297,7 +200,7 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
     Minimises Eq. (photometric-error) by ``iterations`` steps
     :math:`T \leftarrow T \exp(-H^{-1} g)` (module docstring), differentiable with
     respect to every feature and saliency map (and ``T_init``) through the sampling,
-    the weights, the solve and the unrolled iterations.
+    the weights, the solve and the unrolled iterations (``tcref.unrolled``).
 
     Args:
         F_r: ``(B, C, H, W)`` reference features.
@@ -315,73 +218,8 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
         list of ``iterations`` poses ``T_q_r``, each ``(B, 4, 4)``, the k-th after k steps.
     """
     F_q, S_r, S_q, D_r, K_r, K_q, T = _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init)
-    system = _prepare_level(F_r, S_r, D_r, K_r, F_q, S_q, K_q)
-    iterates = []
-    for _ in range(iterations):
-        T = T @ _exp(-_step(system, T, gamma))
-        iterates.append(T)
-    return iterates
-
-
-def _prepare_level(F_r, S_r, D_r, K_r, F_q, S_q, K_q):
-    """Everything an iteration needs that does not change with the pose."""
-    B, C, H, W = F_r.shape
-    H_q, W_q = F_q.shape[-2:]
-    N = H * W
-    gradient, J_pixel = _jacobian_factors(F_r, D_r, K_r)  # (B, 2, C, N), (B, 2, 6, N)
-    # J_u = gradient_u J_pixel_u is never formed. S_r(u), and the depth's validity, are
-    # folded into J_pixel where it meets the weights: they do not change.
-    saliency = (S_r * (D_r > 0)).reshape(B, 1, 1, N)  # (B, 1, 1, N)
-    J_salient = J_pixel * saliency  # (B, 2, 6, N)
-    (gradient_x, gradient_y), (J_x, J_y), (J_x_salient, J_y_salient) = (
-        gradient.unbind(1), J_pixel.unbind(1), J_salient.unbind(1))  # (B, C, N), (B, 6, N) x 4
-    # S_r A_u = J_pixel^T (S_r gradient^T gradient) J_pixel: a 2x2 middle, cost independent of C.
-    G_xx, G_xy, G_yy = ((a * b).sum(1, keepdim=True)  # (B, 1, N) each
-                        for a, b in ((gradient_x, gradient_x), (gradient_x, gradient_y), (gradient_y, gradient_y)))
-    U = torch.addcmul(G_xx * J_x_salient, G_xy, J_y_salient)  # (B, 6, N)
-    V = torch.addcmul(G_xy * J_x_salient, G_yy, J_y_salient)  # (B, 6, N)
-    A = torch.addcmul(J_x[:, :, None] * U[:, None], J_y[:, :, None], V[:, None]).reshape(B, 36, N)  # (B, 36, N)
-    A = torch.index_select(A, 1, _UPPER.to(A.device))  # (B, 21, N): the distinct entries of each block
-    p_r = camera.backproject(D_r, K_r)  # (B, N, 3)
-    max_step = MAX_STEP * max(H, W)  # pixels
-    # K_q followed by pixel -> grid_sample coordinate (align_corners=True): x -> 2x/(W-1) - 1.
-    to_grid = torch.tensor([[2 / max(W_q - 1, 1), 0, -1], [0, 2 / max(H_q - 1, 1), -1], [0, 0, 1]],
-                           dtype=F_r.dtype, device=F_r.device)
-    return dict(
-        p_r=torch.cat([p_r, torch.ones_like(p_r[..., :1])], -1).transpose(1, 2).contiguous(),  # (B, 4, N)
-        K_grid=to_grid @ K_q,  # (B, 3, 3)
-        # |grid| <= bound is tcref.warp's "inside": 0 <= x <= W-1 within INSIDE_TOLERANCE pixels.
-        bound=(1 + warp.INSIDE_TOLERANCE * to_grid.diagonal()[:2]).reshape(1, 2, 1),  # (1, 2, 1)
-        # (B, C+1, H_q, W_q): one sampling call per iteration; channels-last samples faster on CPUs.
-        query=torch.cat([F_q, S_q], 1).contiguous(memory_format=torch.channels_last),
-        F_r=F_r.reshape(B, C, N),  # (B, C, N)
-        gradient=gradient,  # (B, 2, C, N)
-        J_pixel=J_salient.transpose(1, 2).reshape(B, 6, 2 * N),  # (B, 6, 2N) S_r J_pixel^T, x then y
-        A=A,  # (B, 21, N) S_r A_u, upper triangles
-        symmetric=_SYMMETRIC.to(F_r.device),  # (6, 6) positions among the 21
-        metric=step_metric(J_pixel, D_r),  # (B, 6, 6)
-        max_step=max_step,
-    )
-
-
-def _step(system, T, gamma):
-    """One Gauss-Newton step delta (B, 6) at the pose T (B, 4, 4)."""
-    B, C, N = system["F_r"].shape
-    p_q = (system["K_grid"] @ T[:, :3]) @ system["p_r"]  # (B, 3, N): grid_sample coordinates times depth
-    z = p_q[:, 2:]  # (B, 1, N)
-    grid = p_q[:, :2] / z.clamp(min=camera.MIN_DEPTH)  # (B, 2, N), in [-1, 1] inside the query
-    inside = grid.abs() <= system["bound"]  # (B, 2, N)
-    valid = inside[:, :1] & inside[:, 1:] & (z > camera.MIN_DEPTH)  # (B, 1, N)
-    sampled = F.grid_sample(system["query"], grid.transpose(1, 2)[:, None], mode="bilinear",
-                            padding_mode="zeros", align_corners=True)[:, :, 0]  # (B, C+1, N)
-    residual = sampled[:, :C] - system["F_r"]  # (B, C, N)
-    w = sampled[:, C:] * huber_weight(residual, gamma) * valid  # (B, 1, N): w_u / S_r(u)
-    H = (system["A"] @ w.transpose(1, 2))[:, system["symmetric"], 0]  # (B, 6, 6) sum of w_u A_u
-    # g = sum_u w_u J_u^T r_u = sum_u (S_r J_pixel_u)^T gradient_u^T (w r_u), w = w_u / S_r(u): the
-    # C channels meet the gradient once, and J_u is never formed.
-    projected = (system["gradient"] * (residual * w)[:, None]).sum(2)  # (B, 2, N)
-    g = system["J_pixel"] @ projected.reshape(B, 2 * N, 1)  # (B, 6, 1)
-    return limit_step(solve(H, g[..., 0]), system["metric"], system["max_step"])
+    system = prepare_level(F_r, S_r, D_r, K_r, F_q, S_q, K_q)
+    return unrolled.iterate(system, T, iterations, gamma)
 
 
 def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16, 12, 8, 4),

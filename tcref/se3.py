@@ -27,6 +27,7 @@ Computer Vision*), with :math:`W = [w]_\times`, :math:`\theta = \|w\|`:
     \qquad \exp(\xi) = \begin{bmatrix} R & V v \\ 0 & 1 \end{bmatrix}.
 """
 
+import functools
 import math
 
 import torch
@@ -99,20 +100,35 @@ def _angle_terms(theta_sq, dtype):
 
 
 def _exp_coefficients(w):
-    r"""The coefficients A, B, C of R and V as functions of :math:`\theta = \|w\|`.
+    r"""The coefficients A, B, C of R and V as functions of :math:`\theta = \|w\|`, stacked ``(..., 3)``.
 
-    :math:`A = \sin\theta/\theta`, :math:`B = (1-\cos\theta)/\theta^2`,
-    :math:`C = (\theta-\sin\theta)/\theta^3`, each ``(..., 1, 1)``.
+    :math:`A = \sin\theta/\theta`, :math:`B = (1-\cos\theta)/\theta^2 = 2\sin^2(\theta/2)/\theta^2`,
+    :math:`C = (\theta-\sin\theta)/\theta^3`; below ``_SMALL_ANGLE`` their Taylor series
+    (:math:`1 - \theta^2/6 + \theta^4/120 - \theta^6/5040`, :math:`1/2 - \theta^2/24 + \dots`,
+    :math:`1/6 - \theta^2/120 + \dots`), all three in one Horner evaluation.
     """
-    t2 = (w * w).sum(-1)[..., None, None]
+    t2 = (w * w).sum(-1, keepdim=True)  # (..., 1)
     theta, small = _angle_terms(t2, w.dtype)
-    half_sin = torch.sin(theta / 2)
-    A = torch.where(small, 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42)), torch.sin(theta) / theta)
-    B = torch.where(small, 0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56)),
-                    2 * half_sin * half_sin / theta ** 2)
-    C = torch.where(small, 1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72)),
-                    (theta - torch.sin(theta)) / theta ** 3)
-    return A, B, C
+    taylor, powers = _exp_constants(w.dtype, w.device)[1:]
+    sin, half_sin = torch.sin(theta), torch.sin(theta / 2)
+    closed = torch.cat([sin, 2 * half_sin * half_sin, theta - sin], -1) / theta ** powers  # (..., 3)
+    series = taylor[3]
+    for k in (2, 1, 0):
+        series = torch.addcmul(taylor[k], series, t2)  # (..., 3)
+    return torch.where(small, series, closed)
+
+
+@functools.cache
+def _exp_constants(dtype, device):
+    r"""The basis of :math:`\mathfrak{se}(3)` ``(6, 16)`` (``xi @ G`` is ``hat(xi)`` flattened), the
+    Taylor coefficients of A, B, C ``(4, 3)`` (row k: the coefficients of :math:`\theta^{2k}`) and
+    the powers ``(1, 2, 3)`` of their closed-form denominators; made once per dtype and device,
+    never as inference tensors."""
+    with torch.inference_mode(False):
+        taylor = torch.tensor([[1, 1 / 2, 1 / 6], [-1 / 6, -1 / 24, -1 / 120], [1 / 120, 1 / 720, 1 / 5040],
+                               [-1 / 5040, -1 / 40320, -1 / 362880]], dtype=dtype, device=device)
+        return (hat(torch.eye(6, dtype=dtype, device=device)).reshape(6, 16), taylor,
+                torch.arange(1, 4, dtype=dtype, device=device))
 
 
 def so3_exp(w):
@@ -126,13 +142,24 @@ def so3_exp(w):
     """
     check_tensor(w, "w", (3,))
     W = skew(w)
-    A, B, _ = _exp_coefficients(w)
+    A, B, _ = _exp_coefficients(w)[..., None, None].unbind(-3)  # (..., 1, 1) each
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
     return eye + A * W + B * (W @ W)
 
 
 def exp(xi):
     r"""The SE(3) exponential :math:`\exp(\xi) = \begin{bmatrix}R & Vv\\0&1\end{bmatrix}`.
+
+    Computed as the series of the twist matrix :math:`X = \xi^\wedge` that the closed
+    forms of R and V sum to: :math:`X^3 = -\theta^2 X` (rotation block :math:`W^3 = -\theta^2 W`,
+    translation :math:`W^2 v`), so
+
+    .. math::
+        \exp(X) = I + X + B X^2 + C X^3,
+
+    whose rotation block is :math:`I + (1 - C\theta^2) W + B W^2 = I + A W + B W^2` and whose
+    translation is :math:`(I + B W + C W^2) v = V v`: two 4×4 products, in few operations
+    (the solver calls it every iteration).
 
     Args:
         xi: ``(..., 6)`` twist ``(v, w)``, translation first.
@@ -141,14 +168,11 @@ def exp(xi):
         ``(..., 4, 4)`` pose.
     """
     check_tensor(xi, "xi", (6,))
-    v, w = xi[..., :3], xi[..., 3:]
-    W = skew(w)
-    WW = W @ W
-    A, B, C = _exp_coefficients(w)
-    eye = torch.eye(3, dtype=xi.dtype, device=xi.device)
-    R = eye + A * W + B * WW
-    V = eye + B * W + C * WW
-    return _compose_matrix(R, (V @ v[..., None])[..., 0])
+    X = (xi @ _exp_constants(xi.dtype, xi.device)[0]).reshape(xi.shape[:-1] + (4, 4))  # hat(xi)
+    X2 = X @ X
+    _, B, C = _exp_coefficients(xi[..., 3:])[..., None, None].unbind(-3)  # (..., 1, 1) each
+    eye = torch.eye(4, dtype=xi.dtype, device=xi.device)
+    return torch.addcmul(torch.addcmul(X + eye, B, X2), C, X2 @ X)
 
 
 def _compose_matrix(R, t):

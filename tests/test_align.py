@@ -14,7 +14,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from tcref import align, camera, data, se3, warp
+from tcref import align, camera, data, gauss_newton, se3, warp
 from tcref.baselines import grayscale
 from tcref.bench import analytic_scene, exact_reference, straightforward_align, straightforward_align_pyramid
 
@@ -188,7 +188,7 @@ def test_a_nearly_textureless_system_takes_a_bounded_step():
     F_r, F_q = 0.5 + 1e-6 * scene["F_r"], 0.6 + 1e-6 * scene["F_q"]
     T_1 = align.align(F_r, None, scene["D_r"], scene["K"], F_q, None, scene["K"], iterations=1)[0]
     delta = -se3.log(T_1)  # (B, 6)
-    J_pixel = align._jacobian_factors(F_r, scene["D_r"], scene["K"])[1]
+    J_pixel = align.jacobian_factors(F_r, scene["D_r"], scene["K"])[1]
     metric = align.step_metric(J_pixel, scene["D_r"])
     rms = (delta[:, None] @ metric @ delta[..., None]).sqrt().flatten()
     assert torch.allclose(rms, torch.full_like(rms, align.MAX_STEP * 160), rtol=1e-6)
@@ -197,7 +197,7 @@ def test_a_nearly_textureless_system_takes_a_bounded_step():
 def test_step_metric_is_the_mean_squared_pixel_motion():
     scene = analytic_scene(batch=2, seed=38)
     delta = 1e-4 * torch.randn(2, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(39))
-    J_pixel = align._jacobian_factors(scene["F_r"], scene["D_r"], scene["K"])[1]
+    J_pixel = align.jacobian_factors(scene["F_r"], scene["D_r"], scene["K"])[1]
     predicted = (delta[:, None] @ align.step_metric(J_pixel, scene["D_r"]) @ delta[..., None]).flatten()
     uv_0, _ = warp.warp_coords(scene["D_r"], scene["K"], scene["K"], se3.exp(0 * delta))
     uv_1, _ = warp.warp_coords(scene["D_r"], scene["K"], scene["K"], se3.exp(delta))
@@ -254,10 +254,10 @@ def test_precomputed_blocks_and_factors_give_the_normal_equations():
     D_r = torch.rand(2, 1, 6, 8, dtype=torch.float64) + 1
     D_r[1, 0, 2, 3] = 0
     K = torch.tensor([[6.0, 0, 3.5], [0, 6.0, 2.5], [0, 0, 1]], dtype=torch.float64).expand(2, 3, 3)
-    system = align._prepare_level(F_r, S_r, D_r, K, F_r, S_r, K)
+    system = align.prepare_level(F_r, S_r, D_r, K, F_r, S_r, K)
     J = align.reference_jacobian(F_r, D_r, K)  # (B, N, C, 6)
     S = S_r.reshape(2, -1, 1, 1)
-    expected_blocks = (S * J.transpose(-1, -2) @ J).reshape(2, -1, 36)[..., align._UPPER]  # (B, N, 21)
+    expected_blocks = (S * J.transpose(-1, -2) @ J).reshape(2, -1, 36)[..., gauss_newton.UPPER]  # (B, N, 21)
     assert torch.allclose(system["A"].transpose(1, 2), expected_blocks, atol=1e-12)
     r = torch.randn(2, 4, 48, dtype=torch.float64)  # g = sum_u S_r J_u^T r_u, through the factors
     g = system["J_pixel"] @ (system["gradient"] * r[:, None]).sum(2).reshape(2, -1, 1)
@@ -360,10 +360,3 @@ def test_argument_errors_name_the_argument():
         F_r, _, D_r, K, F_q, _, _ = pyramid_args(scene)
         F_r[1] = F_r[1][..., :-1]
         align.align_pyramid(F_r, None, D_r, K, F_q, None, K)
-
-
-def test_the_loop_exponential_is_tcref_se3_exp():
-    torch.manual_seed(33)
-    xi = torch.randn(64, 6, dtype=torch.float64) * torch.logspace(-9, 0.5, 64, dtype=torch.float64)[:, None]
-    assert torch.allclose(align._exp(xi), se3.exp(xi), atol=1e-12)
-    assert torch.allclose(align._exp(xi.float()), se3.exp(xi.float()), atol=1e-5)
