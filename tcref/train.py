@@ -260,17 +260,18 @@ def _train(args, device, rank, world, dataset):
     if (args.steps is not None and args.steps < 1) or args.checkpoint_every < 1:
         raise ValueError("--steps and --checkpoint-every: expected positive integers")
     per_step = args.micro_batch * world
-    if args.micro_batch < 1 or EFFECTIVE_BATCH % per_step:
+    effective_batch = per_step if args.loss == "warmstart" else EFFECTIVE_BATCH  # phase 0: no accumulation
+    if args.micro_batch < 1 or effective_batch % per_step:
         raise ValueError(f"--micro-batch {args.micro_batch} × {world} processes must divide the "
-                         f"effective mini-batch of {EFFECTIVE_BATCH}")
-    accumulation = EFFECTIVE_BATCH // per_step
+                         f"effective mini-batch of {effective_batch}")
+    accumulation = effective_batch // per_step
     epoch_triplets = len(dataset) if args.epoch_triplets is None else args.epoch_triplets
     if epoch_triplets < 0 or (epoch_triplets == 0 and args.steps is None):
         raise ValueError("--epoch-triplets: expected a positive count, or 0 together with --steps")
-    steps_per_epoch = math.ceil(epoch_triplets / EFFECTIVE_BATCH)
+    steps_per_epoch = math.ceil(epoch_triplets / effective_batch)
     steps = args.steps or 2 * steps_per_epoch
     recipe = {"loss": args.loss, "seed": args.seed, "epoch_triplets": epoch_triplets, "steps": steps,
-              "steps_per_epoch": steps_per_epoch, "iterations": iterations, "effective_batch": EFFECTIVE_BATCH,
+              "steps_per_epoch": steps_per_epoch, "iterations": iterations, "effective_batch": effective_batch,
               "micro_batch": args.micro_batch, "processes": world, "init": args.init}
     log_path = Path(args.log or Path(args.out).with_suffix(".csv"))
     check_output(args.out, "--out")

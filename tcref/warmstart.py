@@ -26,7 +26,10 @@ from tcref import baselines, handcrafted
 
 SALIENCY = 0.9  # the uniform saliency the warm start regresses to
 OTHER_CHANNELS = 0.5  # the value of the feature channels beyond the hand-made ones
-LR = 1e-3  # Adam's learning rate of the warm start (the regression is easy; 1e-4 was slower)
+LR = 1e-3  # Adam's learning rate of the warm start
+# The warm start steps once per micro-batch (no accumulation to 16 triplets): a regression
+# wants many small steps. Measured: 64 steps of 16 triplets (22 CPU-minutes) learned only the
+# targets' means (RMS error 0.29 at level 0, the targets' own spread 0.28).
 
 
 def warmstart_targets(rgb, levels=4):
