@@ -78,7 +78,7 @@ def cumulative_groups(results, min_pairs=MIN_PANEL_PAIRS):
         if mask.sum() >= min_pairs:
             panels.append((f"{key.replace('/', ' – ')} ({mask.sum()})", mask))
         else:
-            left_out[key] = int(mask.sum())
+            left_out[str(key)] = int(mask.sum())
     return panels, left_out
 
 
