@@ -226,7 +226,7 @@ def test_warm_start_regresses_onto_the_handmade_features(tmp_path):
     network that outputs exactly the targets has zero loss."""
     from tcref import warmstart
 
-    _, log = run_main(tmp_path, PlaneTriplets(16), "--loss", "warmstart", "--micro-batch", "4",
+    _, log = run_main(tmp_path, PlaneTriplets(16), "--loss", "warmstart", "--micro-batch", "16",
                       "--epoch-triplets", "0", "--steps", "6")
     total = [float(row["total"]) for row in log]
     assert {float(row["lr"]) for row in log} == {warmstart.LR} and total[-1] < 0.9 * total[0], total
