@@ -78,3 +78,15 @@ def test_evaluate_prints_its_float_settings(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert printed.startswith("float settings: torch ") and "ATEN_CPU_CAPABILITY=" in printed
     assert json.loads((tmp_path / "results.json").read_text())["pairs"] == 2
+
+
+def test_demo_prints_its_float_settings_before_the_work(tmp_path, capsys, monkeypatch):
+    def stop(*args, **kwargs):
+        raise ValueError("stopped before the benchmark")
+
+    monkeypatch.setattr(demo.evaluate, "load_networks", lambda paths: {})  # (loading is tested above)
+    monkeypatch.setattr(demo.evaluate, "run_benchmark", stop)
+    assert cli.main(["demo", "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    printed = capsys.readouterr()
+    assert printed.out.startswith("float settings: torch ") and "1 thread," in printed.out
+    assert "stopped before the benchmark" in printed.err
