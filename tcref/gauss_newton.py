@@ -2,13 +2,18 @@ r"""One level of the inverse-compositional Gauss-Newton solver: its system, one 
 
 The method is derived in ``tcref.align`` (module docstring); this module holds its
 arithmetic. Once per level, :func:`prepare_level` computes everything that does not
-change with the pose: the reference points, the blocks :math:`S_r A_u = S_r J_u^\top J_u`
-(their 21 distinct entries), the two factors of :math:`J_u = \nabla F_r(u)\,
-J_{\text{pixel}}(p_u)` and the metric of the step limit. Every iteration, :func:`step`
-warps, samples features and saliency together, forms
+change with the pose: the reference points, the two factors of :math:`J_u = \nabla F_r(u)\,
+J_{\text{pixel}}(p_u)` (``(C, 2)`` and ``(2, 6)``), the 2×2 Gram matrix of the image
+gradient :math:`G_u = \nabla F_r(u)^\top \nabla F_r(u)` applied to the second,
+:math:`G_u J_{\text{pixel}}(p_u)`, and the metric of the step limit. Every iteration,
+:func:`step` warps, samples features and saliency together, and forms the normal equations
+without ever forming :math:`J_u` or a per-pixel 6×6 block,
 
 .. math::
-    H = \sum_u w_u A_u, \qquad g = \sum_u J_{\text{pixel}}^\top \big(\nabla F_r^\top w_u r_u\big),
+    H = \sum_u w_u J_u^\top J_u = \sum_u (S_r J_{\text{pixel}})_u^\top\, \frac{w_u}{S_r(u)}\, (G J_{\text{pixel}})_u,
+    \qquad g = \sum_u (S_r J_{\text{pixel}})_u^\top \Big(\nabla F_r^\top \frac{w_u}{S_r(u)} r_u\Big),
+
+(each one product over the :math:`2N` rows of the stacked x and y Jacobians),
 
 solves (:func:`solve`), shortens the step if it is huge (:func:`limit_step`) and returns
 :math:`T \exp(-\delta)` with what the analytic backward of ``tcref.unrolled`` needs.
@@ -23,12 +28,6 @@ from tcref.robust import huber_weight
 
 DAMPING = 1e-6  # relative damping of the 6x6 solve, lambda = DAMPING tr(H) / 6 (see solve)
 MAX_STEP = 0.25  # a step may move the reference pixels by this fraction of the image size, RMS (see limit_step)
-
-_ROW, _COLUMN = torch.triu_indices(6, 6)  # (21,) each: the distinct entries of a symmetric 6x6 block
-UPPER = 6 * _ROW + _COLUMN  # (21,) their positions in the row-major 36
-SYMMETRIC = torch.zeros(6, 6, dtype=torch.long)  # (6, 6): each entry's position among the 21
-SYMMETRIC[_ROW, _COLUMN] = SYMMETRIC[_COLUMN, _ROW] = torch.arange(21)
-
 
 def jacobian_factors(F_r, D_r, K_r):
     """The two factors of :math:`J_u`: image gradients ``(B, 2, C, N)`` (x, y) and the
@@ -129,15 +128,11 @@ def prepare_level(F_r, S_r, D_r, K_r, F_q, S_q, K_q):
     # folded into J_pixel where it meets the weights: they do not change.
     saliency = (S_r * (D_r > 0)).reshape(B, 1, 1, N)  # (B, 1, 1, N)
     J_salient = J_pixel * saliency  # (B, 2, 6, N)
-    (gradient_x, gradient_y), (J_x, J_y), (J_x_salient, J_y_salient) = (
-        gradient.unbind(1), J_pixel.unbind(1), J_salient.unbind(1))  # (B, C, N), (B, 6, N) x 4
-    # S_r A_u = J_pixel^T (S_r gradient^T gradient) J_pixel: a 2x2 middle, cost independent of C.
+    (gradient_x, gradient_y), (J_x, J_y) = gradient.unbind(1), J_pixel.unbind(1)  # (B, C, N), (B, 6, N) x 2
+    # J_u^T J_u = J_pixel^T G J_pixel with G = gradient^T gradient: a 2x2 middle, cost independent of C.
     G_xx, G_xy, G_yy = ((a * b).sum(1, keepdim=True)  # (B, 1, N) each
                         for a, b in ((gradient_x, gradient_x), (gradient_x, gradient_y), (gradient_y, gradient_y)))
-    U = torch.addcmul(G_xx * J_x_salient, G_xy, J_y_salient)  # (B, 6, N)
-    V = torch.addcmul(G_xy * J_x_salient, G_yy, J_y_salient)  # (B, 6, N)
-    A = torch.addcmul(J_x[:, :, None] * U[:, None], J_y[:, :, None], V[:, None]).reshape(B, 36, N)  # (B, 36, N)
-    A = torch.index_select(A, 1, UPPER.to(A.device))  # (B, 21, N): the distinct entries of each block
+    G_J = torch.cat([torch.addcmul(G_xx * J_x, G_xy, J_y), torch.addcmul(G_xy * J_x, G_yy, J_y)], 2)  # (B, 6, 2N)
     p_r = camera.backproject(D_r, K_r)  # (B, N, 3)
     # K_q followed by pixel -> grid_sample coordinate (align_corners=True): x -> 2x/(W-1) - 1.
     to_grid = torch.tensor([[2 / max(W_q - 1, 1), 0, -1], [0, 2 / max(H_q - 1, 1), -1], [0, 0, 1]],
@@ -152,8 +147,7 @@ def prepare_level(F_r, S_r, D_r, K_r, F_q, S_q, K_q):
         F_r=F_r.reshape(B, C, N),  # (B, C, N)
         gradient=gradient,  # (B, 2, C, N)
         J_pixel=J_salient.transpose(1, 2).reshape(B, 6, 2 * N),  # (B, 6, 2N) S_r J_pixel^T, x then y
-        A=A,  # (B, 21, N) S_r A_u, upper triangles
-        symmetric=SYMMETRIC.to(F_r.device),  # (6, 6) positions among the 21
+        G_J=G_J,  # (B, 6, 2N) (G J_pixel)^T, x then y
         metric=step_metric(J_pixel, D_r),  # (B, 6, 6)
         max_step=MAX_STEP * max(H, W),  # pixels
     )
@@ -180,12 +174,14 @@ def step(system, T, gamma):
     robust = huber_weight(residual, gamma)  # (B, 1, N)
     S_q = sampled[:, C:]  # (B, 1, N)
     w = S_q * robust * valid  # (B, 1, N): w_u / S_r(u)
-    H = (system["A"] @ w.transpose(1, 2))[:, system["symmetric"], 0]  # (B, 6, 6) sum of w_u A_u
-    # g = sum_u w_u J_u^T r_u = sum_u (S_r J_pixel_u)^T gradient_u^T (w r_u), w = w_u / S_r(u): the
-    # C channels meet the gradient once, and J_u is never formed.
+    # H = sum_u (S_r J_pixel_u)^T w (G J_pixel)_u and g = sum_u (S_r J_pixel_u)^T gradient_u^T (w r_u),
+    # w = w_u / S_r(u): the C channels meet the gradient once, and J_u is never formed.
+    weighted_G_J = (system["G_J"].reshape(B, 6, 2, N) * w[:, :, None]).reshape(B, 6, 2 * N)  # (B, 6, 2N)
+    H = system["J_pixel"] @ weighted_G_J.transpose(1, 2)  # (B, 6, 6)
     weighted = residual * w  # (B, C, N)
     projected = (system["gradient"] * weighted[:, None]).sum(2).reshape(B, 2 * N, 1)  # (B, 2N, 1)
     g = (system["J_pixel"] @ projected)[..., 0]  # (B, 6)
     record = dict(T=T, M=M, z=z, z_safe=z_safe, grid=grid, points=points, valid=valid, residual=residual,
-                  robust=robust, S_q=S_q, w=w, weighted=weighted, projected=projected, H=H, g=g)
+                  robust=robust, S_q=S_q, w=w, weighted=weighted, projected=projected, weighted_G_J=weighted_G_J,
+                  H=H, g=g)
     return update(T, H, g, system["metric"], system["max_step"]), record

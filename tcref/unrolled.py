@@ -10,12 +10,14 @@ in reverse, with the chain rule written out below; the ``6 × 6`` part of an ite
 differentiated by autograd, recomputed from the recorded :math:`T_k, H_k, g_k`.
 
 **Backward of iteration k** (shapes ``(B, ·, N)``, per pixel :math:`u`; a bar is the
-gradient of the loss, :math:`\bar x = \partial L / \partial x`). From :math:`\bar H_k`
-(folded onto the 21 distinct entries, :math:`\bar h`) and :math:`\bar g_k`:
+gradient of the loss, :math:`\bar x = \partial L / \partial x`; :math:`J` is
+:math:`S_r J_{\text{pixel}}` and :math:`P = G J_{\text{pixel}}`, the factors of
+``tcref.gauss_newton``, so that :math:`H = \sum_u J_u^\top w_u P_u` and
+:math:`g = \sum_u J_u^\top p_u`). From :math:`\bar H_k` and :math:`\bar g_k`:
 
 .. math::
-    \bar w_u &= \bar h^\top A_u + \bar r_w{}_u^\top r_u, \qquad
-    \bar p_u = J_{\text{pixel},u}\, \bar g, \qquad
+    \bar w_u &= \langle J_u \bar H_k, P_u \rangle + \bar r_w{}_u^\top r_u, \qquad
+    \bar p_u = J_u\, \bar g_k, \qquad
     \bar r_w{}_u = \nabla F_r(u)\, \bar p_u, \\
     \bar r_u &= w_u\, \bar r_w{}_u + \bar w_u\, S_q(u')\, [u\ \text{valid}]\,
                \frac{\partial w_\gamma}{\partial r_u}, \qquad
@@ -27,8 +29,8 @@ values' gradient :math:`(\bar r, \overline{S_q})` goes through the bilinear samp
 (``aten::grid_sampler_2d_backward``, the backward of ``F.grid_sample``) into the query and
 the sample points, then through the projection and :math:`T_k` into :math:`\bar T_k`,
 which is added to the iterate's own gradient and carried to iteration k − 1. The
-constants' gradients are sums over the iterations, two of them one product at the end:
-:math:`\bar A = \sum_k \bar h_k w_k^\top`, :math:`\bar J_{\text{pixel}} = \sum_k \bar g_k p_k^\top`.
+constants' gradients are sums over the iterations, :math:`\bar P = \sum_k w_k J \bar H_k`, and
+:math:`\bar J = \sum_k \bar H_k (w_k P)^\top + \bar g_k p_k^\top` as one product at the end.
 
 Same numbers as autograd through the plain iteration, to rounding
 (``tests/test_align.py``: every iterate and the gradients against ``tcref.bench``'s
@@ -42,7 +44,7 @@ from tcref import camera, gauss_newton
 from tcref.robust import J_huber_weight
 
 # The entries of tcref.gauss_newton.prepare_level's system that gradients flow through.
-DIFFERENTIABLE = ("A", "gradient", "J_pixel", "F_r", "query", "p_r", "K_grid", "metric")
+DIFFERENTIABLE = ("G_J", "gradient", "J_pixel", "F_r", "query", "p_r", "K_grid", "metric")
 
 
 def iterate(system, T, iterations, gamma):
@@ -81,27 +83,29 @@ class UnrolledLevel(torch.autograd.Function):
     def backward(ctx, d_iterates):
         system, records, gamma = ctx.system, ctx.records, ctx.gamma
         needs = dict(zip(DIFFERENTIABLE, ctx.needs_input_grad[4:]))
-        A, gradient, J_pixel, F_r, query, p_r, K_grid = (system[name] for name in DIFFERENTIABLE[:-1])
+        G_J, gradient, J_pixel, F_r, query, p_r, K_grid = (system[name] for name in DIFFERENTIABLE[:-1])
         B, C, N = F_r.shape
-        symmetric = system["symmetric"].reshape(36)
-        d = {name: torch.zeros_like(system[name]) for name in ("gradient", "F_r", "p_r", "K_grid", "metric")
+        d = {name: torch.zeros_like(system[name]) for name in ("G_J", "gradient", "F_r", "p_r", "K_grid", "metric")
              if needs[name]}
-        d_query, d_h, d_g = None, [None] * len(records), [None] * len(records)
+        d_query, d_H, d_g = None, [None] * len(records), [None] * len(records)
         jacobian = _update_jacobians(records, system)  # (K, B, 16, 94)
         d_T = torch.zeros_like(d_iterates[0])  # the gradient reaching T_k from the later iterations
         for k in reversed(range(len(records))):
             r = records[k]
             d_inputs = ((d_iterates[k] + d_T).reshape(B, 1, 16) @ jacobian[k])[:, 0]  # (B, 94)
-            d_T, d_H, d_g[k], d_metric = (x.reshape(shape) for x, shape in zip(
+            d_T, d_H[k], d_g[k], d_metric = (x.reshape(shape) for x, shape in zip(
                 d_inputs.split((16, 36, 6, 36), 1), ((B, 4, 4), (B, 6, 6), (B, 6), (B, 6, 6))))
             if needs["metric"]:
                 d["metric"] += d_metric
-            d_h[k] = d_H.new_zeros(B, 21).index_add_(1, symmetric, d_H.reshape(B, 36))  # (B, 21)
+            d_weighted_G_J = d_H[k].transpose(1, 2) @ J_pixel  # (B, 6, 2N)
+            if needs["G_J"]:
+                d["G_J"].reshape(B, 6, 2, N).addcmul_(d_weighted_G_J.reshape(B, 6, 2, N), r["w"][:, :, None])
             d_projected = (d_g[k][:, None] @ J_pixel).reshape(B, 2, 1, N)  # (B, 2, 1, N)
             d_weighted = torch.addcmul(gradient[:, 0] * d_projected[:, 0], gradient[:, 1], d_projected[:, 1])
             if needs["gradient"]:
                 d["gradient"].addcmul_(d_projected, r["weighted"][:, None])  # (B, 2, C, N)
-            d_w = torch.baddbmm((d_weighted * r["residual"]).sum(1, keepdim=True), d_h[k][:, None], A)  # (B, 1, N)
+            d_w = ((d_weighted_G_J * G_J).reshape(B, 12, N).sum(1, keepdim=True)
+                   + (d_weighted * r["residual"]).sum(1, keepdim=True))  # (B, 1, N)
             d_robust = d_w * r["S_q"] * r["valid"]  # (B, 1, N)
             d_residual = torch.addcmul(d_weighted * r["w"], r["residual"],
                                        d_robust * J_huber_weight(r["residual"], gamma))  # (B, C, N)
@@ -121,10 +125,9 @@ class UnrolledLevel(torch.autograd.Function):
                 d["p_r"] += r["M"].transpose(1, 2) @ d_p_q  # (B, 4, N)
             if needs["K_grid"]:
                 d["K_grid"] += d_M @ r["T"][:, :3].transpose(1, 2)  # (B, 3, 3)
-        if needs["A"]:
-            d["A"] = torch.stack(d_h, 2) @ torch.cat([r["w"] for r in records], 1)  # (B, 21, N)
-        if needs["J_pixel"]:
-            d["J_pixel"] = torch.stack(d_g, 2) @ torch.cat([r["projected"] for r in records], 2).transpose(1, 2)
+        if needs["J_pixel"]:  # sum_k d_H_k (w_k G_J)^T + d_g_k projected_k^T, one product
+            d["J_pixel"] = torch.cat(d_H + [torch.stack(d_g, 2)], 2) @ torch.cat(
+                [r["weighted_G_J"] for r in records] + [r["projected"].transpose(1, 2) for r in records], 1)
         d["query"] = d_query
         return (None, None, None, d_T, *(d.get(name) for name in DIFFERENTIABLE))
 

@@ -14,7 +14,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from tcref import align, camera, data, gauss_newton, se3, warp
+from tcref import align, camera, data, se3, warp
 from tcref.baselines import grayscale
 from tcref.bench import analytic_scene, exact_reference, straightforward_align, straightforward_align_pyramid
 
@@ -248,7 +248,9 @@ def test_reference_jacobian_against_autograd():
     assert torch.equal(J[0, 5 * W + 7], torch.zeros(C, 6, dtype=torch.float64))
 
 
-def test_precomputed_blocks_and_factors_give_the_normal_equations():
+def test_precomputed_factors_give_the_normal_equations():
+    """H = sum_u w_u S_r J_u^T J_u and g = sum_u w_u S_r J_u^T r_u from the per-level factors
+    (tcref.gauss_newton) equal the sums over the full Jacobian of reference_jacobian."""
     torch.manual_seed(18)
     F_r, S_r = torch.rand(2, 4, 6, 8, dtype=torch.float64), torch.rand(2, 1, 6, 8, dtype=torch.float64)
     D_r = torch.rand(2, 1, 6, 8, dtype=torch.float64) + 1
@@ -257,8 +259,10 @@ def test_precomputed_blocks_and_factors_give_the_normal_equations():
     system = align.prepare_level(F_r, S_r, D_r, K, F_r, S_r, K)
     J = align.reference_jacobian(F_r, D_r, K)  # (B, N, C, 6)
     S = S_r.reshape(2, -1, 1, 1)
-    expected_blocks = (S * J.transpose(-1, -2) @ J).reshape(2, -1, 36)[..., gauss_newton.UPPER]  # (B, N, 21)
-    assert torch.allclose(system["A"].transpose(1, 2), expected_blocks, atol=1e-12)
+    w = torch.rand(2, 1, 48, dtype=torch.float64)
+    weighted_G_J = (system["G_J"].reshape(2, 6, 2, 48) * w[:, :, None]).reshape(2, 6, 96)
+    expected_H = torch.einsum("bnci,bn,bncj->bij", S * J, w[:, 0], J)
+    assert torch.allclose(system["J_pixel"] @ weighted_G_J.transpose(1, 2), expected_H, atol=1e-12)
     r = torch.randn(2, 4, 48, dtype=torch.float64)  # g = sum_u S_r J_u^T r_u, through the factors
     g = system["J_pixel"] @ (system["gradient"] * r[:, None]).sum(2).reshape(2, -1, 1)
     assert torch.allclose(g[..., 0], torch.einsum("bnck,bnc->bk", S * J, r.transpose(1, 2)), atol=1e-12)
@@ -266,19 +270,82 @@ def test_precomputed_blocks_and_factors_give_the_normal_equations():
 
 # ---------------------------------------------------------------- equivalences and gradients
 
-def test_fused_iteration_equals_the_straightforward_one():
-    """The per-level blocks and fused sampling give the iterates of the plain implementation
-    that rebuilds H from J every iteration (tcref.bench), both at one level and over the pyramid."""
+def with_saliency(*pyramids, seed):
+    """Random saliency in [0.5, 1) at every level of the given feature pyramids."""
+    g = torch.Generator().manual_seed(seed)
+    return [[0.5 + 0.5 * torch.rand(f[:, :1].shape, generator=g, dtype=f.dtype) for f in F] for F in pyramids]
+
+
+def iterates_and_gradients(solver, F_r, S_r, D_r, K, F_q, S_q, iterations=(16, 12, 8, 4)):
+    """Every iterate ``(K, B, 4, 4)`` of ``solver`` (an ``align_pyramid``), and the gradients of a
+    fixed random weighting of all of them with respect to every feature and saliency map."""
+    leaves = [x.detach().clone().requires_grad_(True) for x in F_r + S_r + F_q + S_q]
+    L = len(F_r)
+    T = torch.stack(solver(leaves[:L], leaves[L:2 * L], D_r, K, leaves[2 * L:3 * L], leaves[3 * L:], K,
+                           iterations=iterations))
+    weights = torch.randn(T.shape, generator=torch.Generator().manual_seed(41), dtype=torch.float64)
+    gradients = torch.autograd.grad((T * weights.to(T.dtype)).sum(), leaves)
+    return T.detach(), gradients
+
+
+def assert_gradients_equal(fast, plain, rtol):
+    for a, b in zip(fast, plain):
+        assert torch.isfinite(a).all() and (a - b).abs().max() <= rtol * b.abs().max().clamp(min=1e-30)
+
+
+def test_fast_solver_follows_the_straightforward_one():
+    """The fast solver (per-level factors, fused sampling, the analytic backward of tcref.unrolled)
+    gives the iterates and gradients of the plain implementation that rebuilds H from J every
+    iteration under autograd (tcref.bench), at one level and over the pyramid, float64."""
     scene = analytic_scene(batch=2, channels=3, T_q_r=offsets(2, 0.2, 2.0, seed=19), seed=20)
     S_r, S_q = torch.rand_like(scene["D_r"]), torch.rand_like(scene["D_r"])
     args = (scene["F_r"], S_r, scene["D_r"], scene["K"], scene["F_q"], S_q, scene["K"])
     T_init = offsets(2, 0.05, 0.5, seed=21)
-    for fused, plain in zip(align.align(*args, T_init=T_init, iterations=5),
-                            straightforward_align(*args, T_init=T_init, iterations=5)):
-        assert torch.allclose(fused, plain, atol=1e-10)
-    fused = align.align_pyramid(*pyramid_args(scene), iterations=(3, 3, 2, 2))
-    plain = straightforward_align_pyramid(*pyramid_args(scene), iterations=(3, 3, 2, 2))
-    assert torch.allclose(torch.stack(fused), torch.stack(plain), atol=1e-10)
+    for fast, plain in zip(align.align(*args, T_init=T_init, iterations=5),
+                           straightforward_align(*args, T_init=T_init, iterations=5)):
+        assert torch.allclose(fast, plain, atol=1e-12, rtol=0)
+    F_r, F_q = align.image_pyramid(scene["F_r"]), align.image_pyramid(scene["F_q"])
+    S_r, S_q = with_saliency(F_r, F_q, seed=42)
+    pyramid = (F_r, S_r, scene["D_r"], scene["K"], F_q, S_q)
+    T_fast, grad_fast = iterates_and_gradients(align.align_pyramid, *pyramid, iterations=(3, 3, 2, 2))
+    T_plain, grad_plain = iterates_and_gradients(straightforward_align_pyramid, *pyramid, iterations=(3, 3, 2, 2))
+    assert torch.allclose(T_fast, T_plain, atol=1e-12, rtol=0)
+    assert_gradients_equal(grad_fast, grad_plain, rtol=1e-9)
+
+
+@needs_data
+@pytest.mark.parametrize("dtype, atol", [(torch.float64, 1e-12), (torch.float32, 5e-6)])
+def test_fast_solver_follows_the_straightforward_one_on_bundled_pairs(dtype, atol):
+    """Two overcast pairs of the test town (raw intensity, true depth, random saliency), 16/12/8/4
+    iterations: every iterate, and in float64 the gradients. float32 tolerance: measured 2.6e-6 m
+    (translations of 1.4 m; rotation entries within 1.2e-7), where float32 and float64 differ by mm."""
+    frames = [(data.load_frame(DATA, "test_01_overcast", i), data.load_frame(DATA, "test_07_overcast", i))
+              for i in (2, 9)]
+    F_r, F_q = (align.image_pyramid(grayscale(torch.stack([pair[k].rgb for pair in frames])).to(dtype))
+                for k in (0, 1))
+    S_r, S_q = with_saliency(F_r, F_q, seed=44)
+    D_r = torch.stack([r.depth_true for r, _ in frames]).to(dtype)
+    K = torch.stack([r.K for r, _ in frames]).to(dtype)
+    T_fast, grad_fast = iterates_and_gradients(align.align_pyramid, F_r, S_r, D_r, K, F_q, S_q)
+    T_plain, grad_plain = iterates_and_gradients(straightforward_align_pyramid, F_r, S_r, D_r, K, F_q, S_q)
+    assert torch.allclose(T_fast, T_plain, atol=atol, rtol=0)
+    if dtype == torch.float64:
+        assert_gradients_equal(grad_fast, grad_plain, rtol=1e-9)
+
+
+@pytest.mark.parametrize("case", list(degenerate_cases()))
+def test_fast_solver_follows_the_straightforward_one_on_degenerate_inputs(case):
+    F_r, S_r, D_r, K_r, F_q, S_q, K_q = degenerate_cases()[case]
+    T_init = offsets(2, 0.05, 0.5, seed=12)
+    results = []
+    for solver in (align.align, straightforward_align):
+        leaves = [x.clone().requires_grad_(True) for x in (F_r, S_r, F_q, S_q)]
+        T = torch.stack(solver(leaves[0], leaves[1], D_r, K_r, leaves[2], leaves[3], K_q, T_init=T_init,
+                               iterations=3))
+        results.append((T.detach(), torch.autograd.grad(T.sum(), leaves)))
+    (T_fast, grad_fast), (T_plain, grad_plain) = results
+    assert torch.equal(T_fast, T_plain)
+    assert_gradients_equal(grad_fast, grad_plain, rtol=1e-9)
 
 
 def test_a_batch_equals_separate_calls():
