@@ -257,3 +257,54 @@ def test_resume_with_the_steps_done_finishes_the_run_there(tmp_path):
         assert torch.equal(value, finished["model"][key]), key
     with pytest.raises(ValueError, match="finished"):
         run_main(tmp_path, dataset, "--resume", "--steps", "1")  # no optimizer state kept
+
+
+
+def step_with_solver(monkeypatch, solver, net, batch, loss):
+    """Loss ``(B,)`` and the gradient of every parameter (one vector) of :func:`train.triplet_losses`
+    with ``solver`` in place of ``align_pyramid``."""
+    monkeypatch.setattr(train, "align_pyramid", solver)
+    total = train.triplet_losses(net, batch, loss, 1.0, ITERATIONS if batch["r0"]["rgb"].shape[-1] == W
+                                 else train.ITERATIONS)["total"]
+    total.sum().backward()
+    return total.detach(), torch.cat([p.grad.flatten() for p in net.parameters()])
+
+
+def as_float64(batch):
+    if isinstance(batch, dict):
+        return {k: as_float64(v) for k, v in batch.items()}
+    return batch.double() if isinstance(batch, torch.Tensor) and batch.is_floating_point() else batch
+
+
+@pytest.mark.parametrize("loss", ["full", "vo"])
+def test_a_step_gives_the_loss_and_gradients_of_the_straightforward_solver(monkeypatch, loss):
+    """The training step with tcref's fast solver (per-level factors, the analytic backward of
+    tcref.unrolled) and with tcref.bench's straightforward one (autograd through the plain
+    iteration) on a fixed batch, in float64: the same loss and gradients (measured: 2e-11 and
+    4e-10 relative)."""
+    from tcref.bench import straightforward_align_pyramid
+
+    batch = as_float64(default_collate(PlaneTriplets(2, seed=3).items))
+    (loss_fast, grad_fast), (loss_plain, grad_plain) = (
+        step_with_solver(monkeypatch, solver, small_net().double(), batch, loss)
+        for solver in (train.align_pyramid, straightforward_align_pyramid))
+    assert torch.allclose(loss_fast, loss_plain, rtol=1e-9, atol=0)
+    assert (grad_fast - grad_plain).abs().max() <= 1e-8 * grad_plain.abs().max()
+
+
+@pytest.mark.skipif(not (DATA / "manifest.json").is_file(), reason="data_small/ is not built")
+def test_a_float32_step_on_a_bundled_triplet_follows_the_straightforward_solver(monkeypatch):
+    """The same comparison in float32 on a data_small triplet (default network, full loss, 16/12/8/4
+    iterations). Measured: loss 6e-7, gradients 1.2e-3 relative, while either solver's float32
+    gradient is 9.5% from the float64 one: through the 120 unrolled iterations float32 is this coarse."""
+    from tcref.bench import straightforward_align_pyramid
+    from tcref.data import TripletDataset
+
+    batch = default_collate([TripletDataset(DATA, "train")[0]])
+    results = []
+    for solver in (train.align_pyramid, straightforward_align_pyramid):
+        torch.manual_seed(0)
+        results.append(step_with_solver(monkeypatch, solver, FeatureSaliencyNet().train(), batch, "full"))
+    (loss_fast, grad_fast), (loss_plain, grad_plain) = results
+    assert torch.allclose(loss_fast, loss_plain, rtol=1e-5, atol=0)
+    assert (grad_fast - grad_plain).abs().max() <= 1e-2 * grad_plain.abs().max()
