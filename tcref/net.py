@@ -157,7 +157,11 @@ class FeatureSaliencyNet(nn.Module):
             raise ValueError(f"image: height and width must be multiples of 16 and at least 32 (the "
                              f"encoder pools 4 times), got H × W = {H} × {W}; crop or resize it, e.g. to "
                              f"{max(32, H // 16 * 16)} × {max(32, W // 16 * 16)}")
-        skips = self.encoder((image - self.mean) / self.std)  # 5 maps, full .. 1/16
+        # Channels-last activations: the CPU convolutions (oneDNN) and their backward run ~1.5x faster
+        # (160×96, 12 images, one thread). Other kernels, other float32 rounding: outputs move by up to
+        # 5e-5 (median 3e-6) from the contiguous layout's, measured on the bundled checkpoint.
+        normalised = ((image - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
+        skips = self.encoder(normalised)  # 5 maps, full .. 1/16
         x = skips[LEVELS]  # (B, widths[4], H/16, W/16)
         features, saliency = [None] * LEVELS, [None] * LEVELS
         for level in reversed(range(LEVELS)):
