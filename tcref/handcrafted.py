@@ -18,7 +18,10 @@ difference of ``tcref.align`` (``torch.gradient``); the blur pads by reflection.
 
 They are the ``handcrafted`` baseline of ``tcref.baselines`` and the regression target of
 the warm start (``tcref.warmstart``). ``SIGMA``, ``EPSILON`` and ``ETA`` were chosen on
-80 pairs of the *training* town (``tcref.baselines`` module docstring), never on test pairs.
+80 evenly spread (r0, q) pairs of the *training* town's triplets, never on test pairs: within
+0.25 m, σ = 1, 2, 3 px gave at best 15.0%, 18.8% and 18.8% (σ = 3 only at the largest η);
+at σ = 2, ε from 0.005 to 0.05 and η from 0.02 to 0.3 all gave 15.0–18.8% (one pair is
+1.25%), and ε = 0.02, η = 0.1 sit in the middle of that plateau.
 """
 
 import math
