@@ -10,6 +10,8 @@ runs them in order, prints each result and writes all of them to ``--out``
   Jacobian every iteration, timed in the same run (interleaved), and their ratio.
 - ``registration_backward``: median milliseconds of a forward + backward pass of one
   pyramid registration with respect to all features and saliency (the training cost).
+- ``training``: training triplets/s (``tcref.train.training_throughput``), full and VO loss,
+  next to the same step with the straightforward solver, and their ratio.
 
 The inputs are :func:`analytic_scene`, a pair that is exactly consistent under the
 warp, so the timed work is that of a converging registration.
@@ -233,16 +235,29 @@ def measure_registration_backward(args):
 
 
 def measure_training(args):
-    """Training triplets/s on the bundled data (network, three alignments, loss, backward)."""
-    from tcref.train import training_throughput
+    """Training triplets/s on the bundled data (network, three alignments, loss, backward), next to
+    the same step with :func:`straightforward_align_pyramid` as the solver (autograd through the
+    plain iteration), measured in the same run, and their ratio.
+
+    The baseline replaces ``tcref.train.align_pyramid`` for the duration of its measurement
+    (``unittest.mock.patch``), so both figures time the one training step of ``tcref.train``.
+    """
+    from unittest import mock
+
+    from tcref import train
 
     rows = []
     for threads in args.threads:
         torch.set_num_threads(threads)
         for loss in ("full", "vo"):
-            rate = training_throughput(loss=loss)
-            rows.append(dict(threads=threads, loss=loss, triplets_per_second=round(rate, 3)))
-            print(f"training      threads={threads} loss={loss:4s}: {rate:6.2f} triplets/s", flush=True)
+            rate = train.training_throughput(loss=loss)
+            with mock.patch.object(train, "align_pyramid", straightforward_align_pyramid):
+                rate_plain = train.training_throughput(loss=loss)
+            rows.append(dict(threads=threads, loss=loss, triplets_per_second=round(rate, 3),
+                             straightforward_triplets_per_second=round(rate_plain, 3),
+                             speedup=round(rate / rate_plain, 2)))
+            print(f"training      threads={threads} loss={loss:4s}: {rate:6.2f} triplets/s "
+                  f"(straightforward {rate_plain:6.2f}, {rate / rate_plain:.1f}x)", flush=True)
     return rows
 
 
