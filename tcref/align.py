@@ -32,11 +32,13 @@ Linearising the left side at :math:`\delta = 0`,
     \delta = H^{-1} g, \qquad H = \sum_u w_u J_u^\top J_u, \qquad g = \sum_u w_u J_u^\top r_u .
 
 :math:`J_u` depends only on the reference, so everything but the weights is computed
-once per level: the blocks :math:`A_u = J_u^\top J_u` (6×6, stored as their 21 distinct
-entries) and the two factors of :math:`J_u = \nabla F_r(u)\, J_{\text{pixel}}(p_u)`. An
-iteration is then one warp, one sample (features and saliency together),
-:math:`H = \sum_u w_u A_u`, :math:`g = \sum_u J_{\text{pixel}}^\top (\nabla F_r^\top w_u r_u)`
-and a 6×6 solve; only the sample and one product see the :math:`C` channels.
+once per level: the two factors of :math:`J_u = \nabla F_r(u)\, J_{\text{pixel}}(p_u)` and
+:math:`G_u J_{\text{pixel}}(p_u)` with the 2×2 :math:`G_u = \nabla F_r(u)^\top \nabla F_r(u)`,
+so that :math:`J_u^\top J_u = J_{\text{pixel}}^\top G_u J_{\text{pixel}}`. An iteration is then
+one warp, one sample (features and saliency together),
+:math:`H = \sum_u w_u J_{\text{pixel}}^\top (G J_{\text{pixel}})_u`,
+:math:`g = \sum_u J_{\text{pixel}}^\top (\nabla F_r^\top w_u r_u)` and a 6×6 solve; only the
+sample and one product see the :math:`C` channels.
 
 **The update.** The relation found says that the point :math:`x = \exp(\delta) p_u` of
 the reference looks like :math:`T p_u = T \exp(\delta)^{-1} x` in the query, for every
