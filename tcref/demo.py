@@ -1,8 +1,8 @@
 """``python -m tcref demo``: the main job, with no arguments.
 
 Relocalizes the bundled test pairs (``data_small/``) with every method of
-``tcref.baselines`` and the two bundled checkpoints (``data_small/models/ours.pt``,
-``ours_vo.pt``), prints the accuracy table, the relative pose error and the relative
+``tcref.baselines`` and the three bundled checkpoints (``data_small/models/warmstart.pt``,
+``ours.pt``, ``ours_vo.pt``), prints the accuracy table, the relative pose error and the relative
 saliency of cars and people, and writes ``results.json`` and the plots to
 ``./demo_out/``. It is ``python -m tcref evaluate`` on the bundled data with a
 budget of pairs and triplets (``PAIRS``, ``TRIPLETS``, spread evenly over the test set)
@@ -50,7 +50,7 @@ def main(args):
         raise FileNotFoundError(f"{root / 'manifest.json'}: the bundled dataset is missing; run the demo from "
                                 f"the repository root, or rebuild it with python -m tcref make-data --out data_small")
     check_output(args.out, "--out", folder=True)
-    networks = evaluate.load_networks([root / "models" / "ours.pt", root / "models" / "ours_vo.pt"])
+    networks = evaluate.load_networks([root / "models" / name for name in ("warmstart.pt", "ours.pt", "ours_vo.pt")])
     print(floats.describe())
     results = evaluate.run_benchmark(root, networks, max_pairs=args.max_pairs, max_triplets=args.max_triplets,
                                      progress=not args.quiet)

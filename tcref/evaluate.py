@@ -43,7 +43,7 @@ def load_networks(paths):
     networks = {}
     for path in map(Path, paths):
         if not path.exists():
-            loss = "vo" if "vo" in path.stem else "full"
+            loss = "warmstart" if "warm" in path.stem else "vo" if "vo" in path.stem else "full"
             raise FileNotFoundError(f"{path}: no such checkpoint; train one with python -m tcref train "
                                     f"--loss {loss} --out {path} (or pass --checkpoint with other files)")
         net = FeatureSaliencyNet.load(path)

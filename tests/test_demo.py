@@ -10,11 +10,12 @@ def test_demo_on_a_few_bundled_pairs(tmp_path, capsys):
     out = tmp_path / "demo"
     assert cli.main(["demo", "--out", str(out), "--max-pairs", "3", "--max-triplets", "1", "--quiet"]) == 0
     printed = capsys.readouterr().out
-    for label in ("Identity", "ORB + PnP", "SIFT + PnP", "Raw intensity", "Ours (VO)", "Ours"):
+    for label in ("Identity", "ORB + PnP", "SIFT + PnP", "Raw intensity", "Hand-made", "Warm start", "Ours (VO)", "Ours"):
         assert label in printed
     results = json.loads((out / "results.json").read_text())
     assert results["pairs"] == 3 and results["triplets"] == 1
-    assert list(results["methods"]) == ["identity", "orb_pnp", "sift_pnp", "intensity", "ours_vo", "ours"]
+    assert list(results["methods"]) == ["identity", "orb_pnp", "sift_pnp", "intensity", "handcrafted", "warmstart",
+                                        "ours_vo", "ours"]
     assert (out / "cumulative_accuracy.png").stat().st_size > 10_000
 
 
@@ -23,7 +24,7 @@ def test_demo_names_the_missing_checkpoint(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(demo, "bundled_root", lambda: tmp_path)
     assert cli.main(["demo", "--out", str(tmp_path / "out")]) == 2
     error = capsys.readouterr().err
-    assert "models/ours.pt: no such checkpoint" in error and "python -m tcref train --loss full" in error
+    assert "models/warmstart.pt: no such checkpoint" in error and "python -m tcref train --loss warmstart" in error
 
 
 def test_demo_without_the_bundled_data(tmp_path, monkeypatch, capsys):
