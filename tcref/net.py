@@ -24,7 +24,7 @@ for the paper's network (full width, frozen encoder).
 **Padding.** Every 3×3 convolution pads by reflection, not with zeros (as torchvision's
 VGG-16 does; the weights are the same either way). Zero padding draws a frame of strong
 feature edges along the image border, fixed in image coordinates: the solver then finds its
-best match at the identity and does not move (measured on data_small with the untrained
+best match at the identity and barely moves (measured on data_small with the untrained
 network: a few centimetres after 40 iterations, under 10 cm in notebook 07, against metres with reflection), so training has no
 signal to start from. With pretrained VGG-16 features the frame matters less; a random or
 small encoder needs the reflection (Monodepth2 pads by reflection for similar reasons).
