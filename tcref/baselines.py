@@ -160,22 +160,24 @@ def standardize(image):
     return 0.5 + INTENSITY_SPREAD * (image - mean) / std
 
 
+def _direct(F_r, depth_r, K_r, F_q, K_q, iterations):
+    """``align_pyramid`` of two feature pyramids without saliency, as a method's ``(T_q_r, failed)``."""
+    T_q_r = align.align_pyramid(F_r, None, depth_r, K_r, F_q, None, K_q, iterations=iterations)[-1]
+    return T_q_r.double(), torch.zeros(T_q_r.shape[0], dtype=torch.bool)
+
+
 @torch.no_grad()
 def intensity(rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
     """Direct alignment of raw intensity: standardized grayscale pyramids (2×2 means), no saliency."""
-    F_r = align.image_pyramid(standardize(grayscale(rgb_r)), len(iterations))
-    F_q = align.image_pyramid(standardize(grayscale(rgb_q)), len(iterations))
-    T_q_r = align.align_pyramid(F_r, None, depth_r, K_r, F_q, None, K_q, iterations=iterations)[-1]
-    return T_q_r.double(), torch.zeros(rgb_r.shape[0], dtype=torch.bool)
+    return _direct(align.image_pyramid(standardize(grayscale(rgb_r)), len(iterations)), depth_r, K_r,
+                   align.image_pyramid(standardize(grayscale(rgb_q)), len(iterations)), K_q, iterations)
 
 
 @torch.no_grad()
 def handcrafted(rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
     """Direct alignment of the hand-made features of ``tcref.handcrafted`` (3 channels), no saliency."""
-    F_r = handcrafted_features.feature_pyramid(grayscale(rgb_r), len(iterations))
-    F_q = handcrafted_features.feature_pyramid(grayscale(rgb_q), len(iterations))
-    T_q_r = align.align_pyramid(F_r, None, depth_r, K_r, F_q, None, K_q, iterations=iterations)[-1]
-    return T_q_r.double(), torch.zeros(rgb_r.shape[0], dtype=torch.bool)
+    return _direct(handcrafted_features.feature_pyramid(grayscale(rgb_r), len(iterations)), depth_r, K_r,
+                   handcrafted_features.feature_pyramid(grayscale(rgb_q), len(iterations)), K_q, iterations)
 
 
 @torch.no_grad()

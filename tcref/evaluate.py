@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from tcref import baselines, floats
-from tcref.files import check_output, read_checkpoint, write_atomically, write_json
+from tcref.files import check_output, write_atomically, write_json
 from tcref.metrics import (CLASSES, condition_order, condition_pair, median_matrix, pose_errors,
                            relative_pose_error, relative_saliency, summarize, summarize_saliency)
 from tcref.net import FeatureSaliencyNet
@@ -47,7 +47,7 @@ def load_networks(paths):
             raise FileNotFoundError(f"{path}: no such checkpoint; train one with python -m tcref train "
                                     f"--loss {loss} --out {path} (or pass --checkpoint with other files)")
         net = FeatureSaliencyNet.load(path)
-        recipe = read_checkpoint(path).get("train", {}).get("recipe", {})
+        recipe = net.recipe
         if recipe.get("loss") not in ("full", "vo", "warmstart"):
             raise ValueError(f"{path}: the checkpoint does not record its training loss (full, vo or warmstart)")
         name = {"full": "ours", "vo": "ours_vo", "warmstart": "warmstart"}[recipe["loss"]]

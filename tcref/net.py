@@ -198,6 +198,8 @@ class FeatureSaliencyNet(nn.Module):
     def load(cls, path, map_location="cpu"):
         """A network saved by ``tcref.train`` (``python -m tcref train``), in eval mode.
 
+        Its training settings are kept as ``net.recipe`` (``{}`` if the file has none).
+
         Raises:
             FileNotFoundError: no such file. ValueError: naming the file, when it is not such a
             checkpoint (another file, a truncated one, another kind, other weights).
@@ -211,6 +213,7 @@ class FeatureSaliencyNet(nn.Module):
             net.load_state_dict(checkpoint["model"])
         except (TypeError, RuntimeError) as error:
             raise ValueError(f"{path}: its weights do not fit a FeatureSaliencyNet ({type(error).__name__})") from None
+        net.recipe = dict(checkpoint.get("train", {}).get("recipe", {}))
         return net.eval()
 
 
