@@ -103,13 +103,21 @@ def align_triplet(net, batch, loss="full", iterations=ITERATIONS):
     F = {f: [x[i * B:(i + 1) * B] for x in features] for i, f in enumerate(frames)}
     S = {f: [x[i * B:(i + 1) * B] for x in saliency] for i, f in enumerate(frames)}
 
-    def align(ref, query):  # -> iterates of T_query_ref
-        return align_pyramid(F[ref], S[ref], batch[ref]["depth"], batch[ref]["K"],
-                             F[query], S[query], batch[query]["K"], iterations=iterations)
+    def align(refs, queries):  # -> iterates of T_query_ref for each (ref, query), one batched call
+        def stack(frames, x):  # the frames' levels side by side in the batch
+            return [torch.cat(levels) for levels in zip(*(x[f] for f in frames))]
+
+        def data(frames, key):
+            return torch.cat([batch[f][key] for f in frames])
+
+        iterates = align_pyramid(stack(refs, F), stack(refs, S), data(refs, "depth"), data(refs, "K"),
+                                 stack(queries, F), stack(queries, S), data(queries, "K"), iterations=iterations)
+        return [[T[i * B:(i + 1) * B] for T in iterates] for i in range(len(refs))]
 
     if loss == "vo":
-        return None, None, align("r0", "r1")
-    return align("r0", "q"), align("r1", "q"), align("r0", "r1")
+        return None, None, align(["r0"], ["r1"])[0]
+    # q -> r0, q -> r1 and r1 -> r0 as one registration of batch 3B: the same numbers, a third of the calls
+    return tuple(align(["r0", "r1", "r0"], ["q", "q", "r1"]))
 
 
 def triplet_losses(net, batch, loss="full", lam=1.0, iterations=ITERATIONS):

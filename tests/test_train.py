@@ -308,3 +308,25 @@ def test_a_float32_step_on_a_bundled_triplet_follows_the_straightforward_solver(
     (loss_fast, grad_fast), (loss_plain, grad_plain) = results
     assert torch.allclose(loss_fast, loss_plain, rtol=1e-5, atol=0)
     assert (grad_fast - grad_plain).abs().max() <= 1e-2 * grad_plain.abs().max()
+
+
+def test_the_three_alignments_of_a_triplet_are_one_batched_registration():
+    """align_triplet registers q -> r0, q -> r1 and r1 -> r0 as one call of batch 3B: every iterate
+    equals that of three separate align_pyramid calls (float64)."""
+    from tcref.align import align_pyramid
+
+    batch = as_float64(default_collate(PlaneTriplets(2, seed=5).items))
+    net = small_net().double().eval()
+    with torch.no_grad():
+        batched = train.align_triplet(net, batch, "full", ITERATIONS)
+        B = batch["r0"]["rgb"].shape[0]
+        features, saliency = net(torch.cat([batch[f]["rgb"] for f in ("r0", "r1", "q")]))
+        F = {f: [x[i * B:(i + 1) * B] for x in features] for i, f in enumerate(("r0", "r1", "q"))}
+        S = {f: [x[i * B:(i + 1) * B] for x in saliency] for i, f in enumerate(("r0", "r1", "q"))}
+        for (ref, query), iterates in zip((("r0", "q"), ("r1", "q"), ("r0", "r1")), batched):
+            separate = align_pyramid(F[ref], S[ref], batch[ref]["depth"], batch[ref]["K"], F[query], S[query],
+                                     batch[query]["K"], iterations=ITERATIONS)
+            assert len(iterates) == len(separate) == sum(ITERATIONS)
+            for T_batched, T_separate in zip(iterates, separate):
+                assert torch.allclose(T_batched, T_separate, rtol=0, atol=1e-12)
+        assert not torch.allclose(batched[0][-1], torch.eye(4, dtype=torch.float64))  # it moved
