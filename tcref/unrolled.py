@@ -26,8 +26,9 @@ gradient of the loss, :math:`\bar x = \partial L / \partial x`; :math:`J` is
 with :math:`r_w = w\, r` (``weighted``), :math:`p` (``projected``) and
 :math:`\partial w_\gamma / \partial r` from ``tcref.robust.J_huber_weight``. The sampled
 values' gradient :math:`(\bar r, \overline{S_q})` goes through the bilinear sampling
-(``aten::grid_sampler_2d_backward``, the backward of ``F.grid_sample``) into the query and
-the sample points, then through the projection and :math:`T_k` into :math:`\bar T_k`,
+(``aten::grid_sampler_2d_backward``, the backward of ``F.grid_sample``) into the sample points
+(and, in one call at the end for all iterations, into the query), then through the projection
+and :math:`T_k` into :math:`\bar T_k`,
 which is added to the iterate's own gradient and carried to iteration k − 1. The
 constants' gradients are sums over the iterations, :math:`\bar P = \sum_k w_k J \bar H_k`, and
 :math:`\bar J = \sum_k \bar H_k (w_k P)^\top + \bar g_k p_k^\top` as one product at the end.
@@ -87,7 +88,7 @@ class UnrolledLevel(torch.autograd.Function):
         B, C, N = F_r.shape
         d = {name: torch.zeros_like(system[name]) for name in ("G_J", "gradient", "F_r", "p_r", "K_grid", "metric")
              if needs[name]}
-        d_query, d_H, d_g = None, [None] * len(records), [None] * len(records)
+        d_H, d_g, d_sampled = [None] * len(records), [None] * len(records), [None] * len(records)
         jacobian = _update_jacobians(records, system)  # (K, B, 16, 94)
         d_T = torch.zeros_like(d_iterates[0])  # the gradient reaching T_k from the later iterations
         for k in reversed(range(len(records))):
@@ -109,11 +110,9 @@ class UnrolledLevel(torch.autograd.Function):
             d_robust = d_w * r["S_q"] * r["valid"]  # (B, 1, N)
             d_residual = torch.addcmul(d_weighted * r["w"], r["residual"],
                                        d_robust * J_huber_weight(r["residual"], gamma))  # (B, C, N)
-            d_sampled = torch.cat([d_residual, d_w * r["robust"] * r["valid"]], 1)[:, :, None]  # (B, C+1, 1, N)
-            d_query_k, d_points = torch.ops.aten.grid_sampler_2d_backward(
-                d_sampled, query, r["points"], 0, 0, True, [needs["query"], True])  # bilinear, zeros, corners
-            if needs["query"]:
-                d_query = d_query_k if d_query is None else d_query + d_query_k
+            d_sampled[k] = torch.cat([d_residual, d_w * r["robust"] * r["valid"]], 1)[:, :, None]  # (B, C+1, 1, N)
+            d_points = torch.ops.aten.grid_sampler_2d_backward(  # bilinear, zeros, corners; the points only
+                d_sampled[k], query, r["points"], 0, 0, True, [False, True])[1]
             if needs["F_r"]:
                 d["F_r"] -= d_residual
             d_xy = d_points[:, 0].transpose(1, 2) / r["z_safe"]  # (B, 2, N)
@@ -128,7 +127,10 @@ class UnrolledLevel(torch.autograd.Function):
         if needs["J_pixel"]:  # sum_k d_H_k (w_k G_J)^T + d_g_k projected_k^T, one product
             d["J_pixel"] = torch.cat(d_H + [torch.stack(d_g, 2)], 2) @ torch.cat(
                 [r["weighted_G_J"] for r in records] + [r["projected"].transpose(1, 2) for r in records], 1)
-        d["query"] = d_query
+        if needs["query"]:  # the query's gradient of all K iterations, one call: K rows of sample points
+            d["query"] = torch.ops.aten.grid_sampler_2d_backward(
+                torch.cat(d_sampled, 2), query, torch.cat([r["points"] for r in records], 1), 0, 0, True,
+                [True, False])[0]
         return (None, None, None, d_T, *(d.get(name) for name in DIFFERENTIABLE))
 
 
