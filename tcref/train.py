@@ -31,6 +31,19 @@ second-moment estimate, whose memory is ~1000 steps, and training stalls (no pro
 the first 80 steps of Ours (VO)). Adam is invariant to the scale of the gradient, so the
 value of the bound only matters relative to the norms of typical steps.
 
+**Per-triplet unit gradients (``--triplet-weight unit``, an option).** Under that clip the
+direction of a step is, in effect, the gradient of its one worst triplet: the norms of single
+steps' gradients span five orders of magnitude (part 2 of the bundled Ours: median 1.8e3,
+largest 1.1e8), because a triplet whose alignment is close to diverging has an ill-conditioned
+solver Jacobian. ``unit`` computes each triplet's gradient at the network's outputs (every
+level's features and saliency of its images), divides it by its norm and only then
+back-propagates through the network (:func:`backward_unit_triplets`), so that every triplet
+of a step has one vote. The default, ``loss``, is the paper's gradient of the mean loss. On
+the validation town (all 240 pairs; ``data_small/models/README.md``), 100 steps from Ours' part 1
+(22.9% within 0.25 m) gave 27.1% with ``unit`` against 22.9% with ``loss`` at lr 1e-4 and
+:math:`\lambda = 10`, and 25.4% against 25.0% after the paper's drop: the bundled Ours and Ours
+(VO) use ``unit`` in part 2.
+
 **Robustness.** A step whose loss or gradient is non-finite on any process is skipped
 and counted: no optimizer update, and the BatchNorm running statistics of the step
 are restored, so a bad batch never changes the model. Checkpoints are written
@@ -84,7 +97,12 @@ def schedule(step, steps_per_epoch, loss="full"):
     return (LR_INIT, LAMBDA_INIT) if step < steps_per_epoch else (LR, LAMBDA)
 
 
-def align_triplet(net, batch, loss="full", iterations=ITERATIONS):
+def triplet_images(batch, loss="full"):
+    """The images the network sees for ``loss``: ``(F B, 3, H, W)``, frame by frame (``r0, r1[, q]``)."""
+    return torch.cat([batch[f]["rgb"] for f in (["r0", "r1", "q"] if loss == "full" else ["r0", "r1"])])
+
+
+def align_triplet(net, batch, loss="full", iterations=ITERATIONS, outputs=None):
     """The network on the triplet's images, then the three alignments of Eq. (final-loss).
 
     Args:
@@ -92,6 +110,8 @@ def align_triplet(net, batch, loss="full", iterations=ITERATIONS):
         batch: collated ``tcref.data.TripletDataset`` items; reads ``r0``, ``r1``
             (``rgb``, ``depth``, ``K``) and ``q`` (``rgb``, ``K``) only.
         loss: ``"full"`` (Ours) or ``"vo"`` (Ours (VO): the references alone, no query).
+        outputs: the network's ``(features, saliency)`` on :func:`triplet_images`, if already
+            computed (then ``net`` is not called).
 
     Returns:
         iterates of ``T_q_r0``, of ``T_q_r1`` (both ``None`` for ``"vo"``) and of
@@ -99,7 +119,7 @@ def align_triplet(net, batch, loss="full", iterations=ITERATIONS):
     """
     frames = ["r0", "r1", "q"] if loss == "full" else ["r0", "r1"]
     B = batch["r0"]["rgb"].shape[0]
-    features, saliency = net(torch.cat([batch[f]["rgb"] for f in frames]))  # one BatchNorm batch
+    features, saliency = net(triplet_images(batch, loss)) if outputs is None else outputs  # one BatchNorm batch
     F = {f: [x[i * B:(i + 1) * B] for x in features] for i, f in enumerate(frames)}
     S = {f: [x[i * B:(i + 1) * B] for x in saliency] for i, f in enumerate(frames)}
 
@@ -136,10 +156,37 @@ def triplet_losses(net, batch, loss="full", lam=1.0, iterations=ITERATIONS):
     return total_loss(batch["T_r0_r1"], *align_triplet(net, batch, loss, iterations), lam=lam)
 
 
-def train_step(model, optimizer, micro_batches, loss="full", lam=1.0, iterations=ITERATIONS):
+def backward_unit_triplets(model, batch, loss, lam, iterations, scale):
+    r"""Back-propagate ``scale`` times the sum over the batch's triplets of each triplet's *unit* gradient.
+
+    The gradient of Eq. (final-loss) at the network's outputs (every level's features and
+    saliency of the triplet's images) is computed first; each triplet's part is divided by
+    its norm, :math:`\bar o_i / \lVert \bar o_i \rVert`, and only then sent through the
+    network. One triplet, one vote (``--triplet-weight unit``; module docstring).
+
+    Returns:
+        the dict of ``tcref.losses.total_loss``, entries ``(B,)``.
+    """
+    outputs = model(triplet_images(batch, loss))
+    leaves = [[x.detach().requires_grad_(True) for x in xs] for xs in outputs]
+    out = total_loss(batch["T_r0_r1"], *align_triplet(None, batch, loss, iterations, leaves), lam=lam)
+    out["total"].sum().backward()  # into the leaves only
+    B = len(out["total"])
+    grads = [x.grad for xs in leaves for x in xs]  # (F B, ., h, w) each, frame-major rows
+    norm = torch.stack([g.reshape(-1, B, g[0].numel()).square().sum((0, 2)) for g in grads]).sum(0).sqrt()  # (B,)
+    weight = torch.where(norm > 0, scale / norm, 0.0).repeat(len(grads[0]) // B)  # (F B,); NaN stays NaN
+    torch.autograd.backward([x for xs in outputs for x in xs],
+                            [g * weight.reshape(-1, 1, 1, 1).to(g.dtype) for g in grads])
+    return out
+
+
+def train_step(model, optimizer, micro_batches, loss="full", lam=1.0, iterations=ITERATIONS,
+               triplet_weight="loss"):
     """One optimizer step over the micro-batches (gradient accumulation), or a skipped one.
 
-    The loss is the mean over every triplet of the step (across processes under DDP).
+    The loss is the mean over every triplet of the step (across processes under DDP);
+    with ``triplet_weight="unit"`` the step's gradient is instead the mean of the triplets'
+    unit gradients at the network's outputs (:func:`backward_unit_triplets`).
     If any loss or gradient is non-finite on any process, the step is skipped: no
     update, and the BatchNorm running statistics are restored. Under DDP the running
     statistics of the processes are averaged after each step, so replicas stay equal.
@@ -155,8 +202,12 @@ def train_step(model, optimizer, micro_batches, loss="full", lam=1.0, iterations
     for i, batch in enumerate(micro_batches):
         sync = not distributed or i == len(micro_batches) - 1  # DDP all-reduces on the last one
         with contextlib.nullcontext() if sync else model.no_sync():
-            out = triplet_losses(model, batch, loss, lam, iterations)
-            (out["total"].sum() / (len(micro_batches) * len(out["total"]))).backward()
+            triplets = len(micro_batches) * len(batch["T_r0_r1"])
+            if triplet_weight == "unit":
+                out = backward_unit_triplets(model, batch, loss, lam, iterations, 1.0 / triplets)
+            else:
+                out = triplet_losses(model, batch, loss, lam, iterations)
+                (out["total"].sum() / triplets).backward()
         for key, value in out.items():
             sums[key] = sums.get(key, 0.0) + value.detach().mean().item() / len(micro_batches)
     params = [p for p in net.parameters() if p.requires_grad]
@@ -214,6 +265,9 @@ def configure_parser(parser):
                         "0: none, every step at the later learning rate and lambda)")
     parser.add_argument("--init", metavar="CHECKPOINT", help="start from this checkpoint's weights (e.g. Ours (VO)) "
                         "with a fresh optimizer, instead of random weights")
+    parser.add_argument("--triplet-weight", choices=["loss", "unit"], default="loss",
+                        help="loss: the gradient of the mean loss (the paper); unit: the mean of each triplet's "
+                        "gradient scaled to unit norm at the network's outputs (default: %(default)s)")
     parser.add_argument("--micro-batch", type=int, default=1, help="triplets per forward pass (default: 1)")
     parser.add_argument("--iterations", default="16,12,8,4", help="iterations per level, coarsest first")
     parser.add_argument("--widths", default=",".join(map(str, SMALL_WIDTHS)), help="encoder channels")
@@ -267,6 +321,8 @@ def _train(args, device, rank, world, dataset):
         raise ValueError(f"--iterations: expected 4 counts (levels 3, 2, 1, 0), got {args.iterations!r}")
     if (args.steps is not None and args.steps < 1) or args.checkpoint_every < 1:
         raise ValueError("--steps and --checkpoint-every: expected positive integers")
+    if args.loss == "warmstart" and args.triplet_weight != "loss":
+        raise ValueError("--triplet-weight unit: only for the alignment losses (full, vo), not warmstart")
     per_step = args.micro_batch * world
     effective_batch = per_step if args.loss == "warmstart" else EFFECTIVE_BATCH  # phase 0: no accumulation
     if args.micro_batch < 1 or effective_batch % per_step:
@@ -280,7 +336,8 @@ def _train(args, device, rank, world, dataset):
     steps = args.steps or 2 * steps_per_epoch
     recipe = {"loss": args.loss, "seed": args.seed, "epoch_triplets": epoch_triplets, "steps": steps,
               "steps_per_epoch": steps_per_epoch, "iterations": iterations, "effective_batch": effective_batch,
-              "micro_batch": args.micro_batch, "processes": world, "init": args.init}
+              "micro_batch": args.micro_batch, "processes": world, "init": args.init,
+              "triplet_weight": args.triplet_weight}
     log_path = Path(args.log or Path(args.out).with_suffix(".csv"))
     check_output(args.out, "--out")
     check_output(log_path, "--log")
@@ -304,7 +361,8 @@ def _train(args, device, rank, world, dataset):
             raise ValueError(f"{args.out}: not a tcref training checkpoint")
         if checkpoint["train"]["optimizer"] is None:
             raise ValueError(f"{args.out}: that run is finished (no optimizer state kept)")
-        changed = [k for k in recipe if k != "steps" and checkpoint["train"]["recipe"].get(k) != recipe[k]]
+        saved = {"triplet_weight": "loss", **checkpoint["train"]["recipe"]}  # runs from before the option
+        changed = [k for k in recipe if k != "steps" and saved.get(k) != recipe[k]]
         if changed or checkpoint["config"] != net.config:
             raise ValueError(f"{args.out}: saved with other settings ({', '.join(changed) or 'widths'})")
         net.load_state_dict(checkpoint["model"])
@@ -363,7 +421,7 @@ def _train(args, device, rank, world, dataset):
         indices = stream_indices(sampler, step * accumulation * args.micro_batch, accumulation * args.micro_batch)
         micro_batches = [to_device(default_collate([dataset[i] for i in indices[j:j + args.micro_batch]]), device)
                          for j in range(0, len(indices), args.micro_batch)]
-        stats = train_step(model, optimizer, micro_batches, args.loss, lam, iterations)
+        stats = train_step(model, optimizer, micro_batches, args.loss, lam, iterations, args.triplet_weight)
         progress["step"] += 1
         progress["skipped_steps"] += stats["skipped"]
         progress["elapsed_s"] = time.perf_counter() - start

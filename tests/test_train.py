@@ -170,6 +170,24 @@ def test_init_starts_from_a_checkpoint_and_epoch_zero_skips_the_initialisation_e
         train._train(args, torch.device("cpu"), 0, 1, dataset)
 
 
+def test_triplet_weight_is_part_of_the_recipe_and_resume_checks_it(tmp_path):
+    dataset = PlaneTriplets(24)
+    interrupted, _ = run_main(tmp_path, dataset, "--triplet-weight", "unit", "--max-minutes", "0")
+    assert interrupted["train"]["recipe"]["triplet_weight"] == "unit"
+    with pytest.raises(ValueError, match="triplet_weight"):
+        run_main(tmp_path, dataset, "--resume")  # the default is "loss"
+    resumed, log = run_main(tmp_path, dataset, "--triplet-weight", "unit", "--resume")
+    assert resumed["train"]["progress"]["step"] == 3 and len(log) == 3
+    # a checkpoint from before the option resumes as "loss", the weighting it was trained with
+    (tmp_path / "old").mkdir()
+    old, _ = run_main(tmp_path / "old", dataset, "--max-minutes", "0")
+    del old["train"]["recipe"]["triplet_weight"]
+    torch.save(old, tmp_path / "old" / "net.pt")
+    assert run_main(tmp_path / "old", dataset, "--resume")[0]["train"]["progress"]["step"] == 3
+    with pytest.raises(ValueError, match="warmstart"):
+        run_main(tmp_path, dataset, "--loss", "warmstart", "--triplet-weight", "unit")
+
+
 DRIVER = """
 import os, sys, types
 import torch
@@ -330,3 +348,33 @@ def test_the_three_alignments_of_a_triplet_are_one_batched_registration():
             for T_batched, T_separate in zip(iterates, separate):
                 assert torch.allclose(T_batched, T_separate, rtol=0, atol=1e-12)
         assert not torch.allclose(batched[0][-1], torch.eye(4, dtype=torch.float64))  # it moved
+
+
+@pytest.mark.parametrize("loss", ["full", "vo"])
+def test_unit_triplet_weight_is_the_mean_of_normalised_per_triplet_gradients(loss):
+    """--triplet-weight unit: the parameters' gradient equals, computed triplet by triplet with
+    autograd (float64), sum_i g_i / (T ||o_i||), g_i the gradient of triplet i's loss and o_i
+    that loss's gradient at the network's outputs (features and saliency of its images)."""
+    batch = as_float64(default_collate(PlaneTriplets(3, seed=7).items))
+    torch.manual_seed(0)
+    net = small_net().double().train()
+    params = list(net.parameters())
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+
+    train.backward_unit_triplets(net, batch, loss, 1.0, ITERATIONS, scale=0.25)
+    unit = torch.cat([p.grad.flatten() for p in params])
+
+    net.load_state_dict(state)
+    outputs = net(train.triplet_images(batch, loss))
+    flat = [x for xs in outputs for x in xs]
+    total = train.total_loss(batch["T_r0_r1"], *train.align_triplet(None, batch, loss, ITERATIONS, outputs))["total"]
+    expected = 0
+    for i in range(3):
+        at_outputs = torch.autograd.grad(total[i], flat, retain_graph=True)
+        norm = torch.sqrt(sum(g.square().sum() for g in at_outputs))
+        g_i = torch.autograd.grad(total[i], params, retain_graph=True)
+        expected = expected + 0.25 * torch.cat([g.flatten() for g in g_i]) / norm
+    assert torch.allclose(unit, expected, rtol=1e-9, atol=1e-12 * expected.abs().max().item())
+    # and it is not the plain mean-loss gradient (the weights differ between triplets)
+    plain = torch.cat([g.flatten() for g in torch.autograd.grad(total.sum(), params, retain_graph=True)])
+    assert not torch.allclose(unit / unit.norm(), plain / plain.norm(), atol=1e-3)
