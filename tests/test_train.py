@@ -210,13 +210,14 @@ sys.exit(status)
 """
 
 
-def test_two_process_torchrun_keeps_replicas_identical(tmp_path):
+@pytest.mark.parametrize("triplet_weight", ["loss", "unit"])
+def test_two_process_torchrun_keeps_replicas_identical(tmp_path, triplet_weight):
     driver = tmp_path / "driver.py"
     driver.write_text(DRIVER.format(tests=str(Path(__file__).parent), out=str(tmp_path)))
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                str(driver), "train", "--out", str(tmp_path / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
                "--iterations", "2,2,1,1", "--micro-batch", "4", "--steps", "2", "--epoch-triplets", "16",
-               "--quiet", "--threads", "1"]
+               "--quiet", "--threads", "1", "--triplet-weight", triplet_weight]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -227,6 +228,7 @@ def test_two_process_torchrun_keeps_replicas_identical(tmp_path):
     assert not torch.equal(rank0["feature_heads.0.weight"], initial["feature_heads.0.weight"])
     checkpoint = torch.load(tmp_path / "net.pt", weights_only=True)
     assert checkpoint["train"]["recipe"]["processes"] == 2
+    assert checkpoint["train"]["recipe"]["triplet_weight"] == triplet_weight
     assert torch.equal(checkpoint["model"]["feature_heads.0.weight"], rank0["feature_heads.0.weight"])
 
 
