@@ -33,16 +33,16 @@ value of the bound only matters relative to the norms of typical steps.
 
 **Per-triplet unit gradients (``--triplet-weight unit``, an option).** Under that clip the
 direction of a step is, in effect, the gradient of its one worst triplet: the norms of single
-steps' gradients span five orders of magnitude (part 2 of the bundled Ours: median 1.8e3,
-largest 1.1e8), because a triplet whose alignment is close to diverging has an ill-conditioned
-solver Jacobian. ``unit`` computes each triplet's gradient at the network's outputs (every
-level's features and saliency of its images), divides it by its norm and only then
-back-propagates through the network (:func:`backward_unit_triplets`), so that every triplet
-of a step has one vote. The default, ``loss``, is the paper's gradient of the mean loss. On
-the validation town (all 240 pairs; ``data_small/models/README.md``), 100 steps from Ours' part 1
-(22.9% within 0.25 m) gave 27.1% with ``unit`` against 22.9% with ``loss`` at lr 1e-4 and
-:math:`\lambda = 10`, and 25.4% against 25.0% after the paper's drop: the bundled Ours and Ours
-(VO) use ``unit`` in part 2.
+steps' gradients span five orders of magnitude (part 2 of the previous bundle's Ours, with
+the mean loss: median 1.8e3, largest 1.1e8), because a triplet whose alignment is close to
+diverging has an ill-conditioned solver Jacobian. ``unit`` computes each triplet's gradient
+at the network's outputs (every level's features and saliency of its images), divides it by
+its norm and only then back-propagates through the network (:func:`backward_unit_triplets`),
+so that every triplet of a step has one vote. The default, ``loss``, is the paper's gradient
+of the mean loss. On the validation town (all 240 pairs; ``data_small/models/README.md``),
+100 steps from Ours' part 1 (22.9% within 0.25 m) gave 27.1% with ``unit`` against 22.9%
+with ``loss`` at lr 1e-4 and :math:`\lambda = 10`, and 25.4% against 25.0% after the paper's
+drop: the bundled Ours and Ours (VO) use ``unit`` in part 2.
 
 **Robustness.** A step whose loss or gradient is non-finite on any process is skipped
 and counted: no optimizer update, and the BatchNorm running statistics of the step
