@@ -97,9 +97,14 @@ def schedule(step, steps_per_epoch, loss="full"):
     return (LR_INIT, LAMBDA_INIT) if step < steps_per_epoch else (LR, LAMBDA)
 
 
+def triplet_frames(loss="full"):
+    """The frames of a triplet that ``loss`` reads: ``r0, r1, q``, or the references alone for ``"vo"``."""
+    return ["r0", "r1", "q"] if loss == "full" else ["r0", "r1"]
+
+
 def triplet_images(batch, loss="full"):
-    """The images the network sees for ``loss``: ``(F B, 3, H, W)``, frame by frame (``r0, r1[, q]``)."""
-    return torch.cat([batch[f]["rgb"] for f in (["r0", "r1", "q"] if loss == "full" else ["r0", "r1"])])
+    """The images the network sees for ``loss``: ``(F B, 3, H, W)``, frame by frame (:func:`triplet_frames`)."""
+    return torch.cat([batch[f]["rgb"] for f in triplet_frames(loss)])
 
 
 def align_triplet(net, batch, loss="full", iterations=ITERATIONS, outputs=None):
@@ -117,7 +122,7 @@ def align_triplet(net, batch, loss="full", iterations=ITERATIONS, outputs=None):
         iterates of ``T_q_r0``, of ``T_q_r1`` (both ``None`` for ``"vo"``) and of
         ``T_r1_r0``: lists of ``(B, 4, 4)``, coarsest level first.
     """
-    frames = ["r0", "r1", "q"] if loss == "full" else ["r0", "r1"]
+    frames = triplet_frames(loss)
     B = batch["r0"]["rgb"].shape[0]
     features, saliency = net(triplet_images(batch, loss)) if outputs is None else outputs  # one BatchNorm batch
     F = {f: [x[i * B:(i + 1) * B] for x in features] for i, f in enumerate(frames)}
@@ -149,7 +154,7 @@ def triplet_losses(net, batch, loss="full", lam=1.0, iterations=ITERATIONS):
     ``{"total": (B,)}``, the mean over each triplet's images.
     """
     if loss == "warmstart":
-        rgb = torch.cat([batch[f]["rgb"] for f in ("r0", "r1", "q")])  # (3B, 3, H, W)
+        rgb = triplet_images(batch)  # (3B, 3, H, W): r0, r1 and q
         B = batch["r0"]["rgb"].shape[0]
         targets = warmstart.warmstart_targets(rgb)
         return {"total": warmstart.warmstart_loss(*net(rgb), targets).view(3, B).mean(0)}
@@ -176,7 +181,7 @@ def backward_unit_triplets(model, batch, loss, lam, iterations, scale):
     norm = torch.stack([g.reshape(-1, B, g[0].numel()).square().sum((0, 2)) for g in grads]).sum(0).sqrt()  # (B,)
     weight = torch.where(norm > 0, scale / norm, 0.0).repeat(len(grads[0]) // B)  # (F B,); NaN stays NaN
     torch.autograd.backward([x for xs in outputs for x in xs],
-                            [g * weight.reshape(-1, 1, 1, 1).to(g.dtype) for g in grads])
+                            [g * weight.reshape(-1, 1, 1, 1) for g in grads])
     return out
 
 
