@@ -81,8 +81,9 @@ kilometres away in one step. For a step of a well-posed system it never binds.
 the arithmetic of a level and of one iteration is in ``tcref.gauss_newton``, and
 ``tcref.unrolled`` differentiates a level's unrolled iterations with an analytic backward
 pass (one ``torch.autograd.Function``), the same gradients as autograd through the plain
-iteration at a fraction of its cost. ``tcref.bench.straightforward_align`` is the plain
-reference both are tested against.
+iteration. On the CPU both directions run as the compiled pixel loops of ``tcref.kernels``
+(numba), which fuse an iteration's forty tensor operations into one pass over the pixels.
+``tcref.bench.straightforward_align`` is the plain reference they are tested against.
 
 **Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting
 from the last estimate of the coarser one; intrinsics from

@@ -16,7 +16,7 @@ without ever forming :math:`J_u` or a per-pixel 6×6 block,
 (each one product over the :math:`2N` rows of the stacked x and y Jacobians),
 
 solves (:func:`solve`), shortens the step if it is huge (:func:`limit_step`) and returns
-:math:`T \exp(-\delta)` with what the analytic backward of ``tcref.unrolled`` needs.
+:math:`T \exp(-\delta)`. On the CPU ``tcref.kernels`` runs the same arithmetic as compiled loops.
 Shapes: ``B`` batch, ``C`` channels, ``N = H W`` reference pixels (row-major).
 """
 
@@ -154,10 +154,10 @@ def prepare_level(F_r, S_r, D_r, K_r, F_q, S_q, K_q):
 
 
 def step(system, T, gamma):
-    """One Gauss-Newton iteration at the pose ``T`` ``(B, 4, 4)``: ``(T exp(-delta), record)``.
+    """One Gauss-Newton iteration at the pose ``T`` ``(B, 4, 4)``: ``T exp(-delta)`` ``(B, 4, 4)``.
 
-    ``record`` holds the intermediate tensors of the iteration (names as in the code) that
-    the backward of ``tcref.unrolled`` reads.
+    The torch form of the iteration (differentiated by autograd); ``tcref.kernels`` runs the
+    same arithmetic as a compiled loop over the pixels on the CPU.
     """
     B, C, N = system["F_r"].shape
     M = system["K_grid"] @ T[:, :3]  # (B, 3, 4)
@@ -181,7 +181,4 @@ def step(system, T, gamma):
     weighted = residual * w  # (B, C, N)
     projected = (system["gradient"] * weighted[:, None]).sum(2).reshape(B, 2 * N, 1)  # (B, 2N, 1)
     g = (system["J_pixel"] @ projected)[..., 0]  # (B, 6)
-    record = dict(T=T, M=M, z=z, z_safe=z_safe, grid=grid, points=points, valid=valid, residual=residual,
-                  robust=robust, S_q=S_q, w=w, weighted=weighted, projected=projected, weighted_G_J=weighted_G_J,
-                  H=H, g=g)
-    return update(T, H, g, system["metric"], system["max_step"]), record
+    return update(T, H, g, system["metric"], system["max_step"])

@@ -54,26 +54,6 @@ def huber_weight(r, gamma, dim=1):
     return gamma / _norms(r, gamma, dim)[1]
 
 
-def J_huber_weight(r, gamma, dim=1):
-    r"""The derivative of the IRLS weight :math:`w = \min(1, \gamma/s)`, :math:`s = \lVert r\rVert`, as a factor.
-
-    .. math::
-        \frac{\partial w}{\partial r} = f\, r^\top, \qquad
-        f = \begin{cases} -\gamma / s^3 & s \ge \gamma \\ 0 & s < \gamma \end{cases}
-
-    (at :math:`s = \gamma` the derivative of the linear branch, as autograd takes it through
-    :func:`huber_weight`'s clamp). For an analytic backward pass (``tcref.unrolled``).
-
-    Args:
-        r, gamma, dim: as :func:`huber`.
-
-    Returns:
-        :math:`f`, the shape of ``r`` with ``dim`` of size 1.
-    """
-    s_sq, s = _norms(r, gamma, dim)
-    return torch.where(s_sq >= gamma * gamma, -gamma / (s * s * s), 0.0)
-
-
 def _norms(r, gamma, dim):
     r""":math:`s^2` and :math:`\max(s, \gamma)`, each with ``dim`` of size 1."""
     check_tensor(r, "r", ())

@@ -1,13 +1,15 @@
 r"""The unrolled Gauss-Newton iterations of one level, as one ``torch.autograd.Function``.
 
 Training back-propagates through every iteration of every alignment (``tcref.losses``).
-Recorded by autograd, one iteration of ``tcref.gauss_newton.step`` is some forty
-operations, a dozen of them on ``(B, C, N)`` tensors, and their backward pass
-materialises as many again (expanded sums, zero-filled buffers, accumulations). This
-Function runs the forward iterations without a graph and differentiates them by hand,
-in reverse, with the chain rule written out below; the ``6 × 6`` part of an iteration,
-:math:`T_{k+1} = T_k \exp(-\mathrm{limit}(\mathrm{solve}(H_k, g_k)))`, is small and is
-differentiated by autograd, recomputed from the recorded :math:`T_k, H_k, g_k`.
+Recorded by autograd, one iteration of ``tcref.gauss_newton.step`` is some forty tensor
+operations, and their backward pass as many again, each a pass over memory or a few
+microseconds of overhead on 6×6 tensors. On the CPU, :class:`UnrolledLevel` runs a level's
+iterations forward without a graph and differentiates them by hand, in reverse, with the
+chain rule below, both as the compiled loops of ``tcref.kernels``; the ``6 × 6`` part of an
+iteration, :math:`T_{k+1} = T_k \exp(-\mathrm{limit}(\mathrm{solve}(H_k, g_k)))`, is
+differentiated by autograd, for all iterations at once, recomputed from the recorded
+:math:`T_k, H_k, g_k` (:func:`_update_jacobians`). On other devices autograd differentiates
+``tcref.gauss_newton.step`` itself.
 
 **Backward of iteration k** (shapes ``(B, ·, N)``, per pixel :math:`u`; a bar is the
 gradient of the loss, :math:`\bar x = \partial L / \partial x`; :math:`J` is
@@ -24,14 +26,16 @@ gradient of the loss, :math:`\bar x = \partial L / \partial x`; :math:`J` is
     \overline{S_q(u')} = \bar w_u\, w_\gamma(r_u)\, [u\ \text{valid}],
 
 with :math:`r_w = w\, r` (``weighted``), :math:`p` (``projected``) and
-:math:`\partial w_\gamma / \partial r` from ``tcref.robust.J_huber_weight``. The sampled
+:math:`\partial w_\gamma / \partial r = f\, r^\top` for the weight :math:`w_\gamma = \min(1, \gamma/s)` of
+``tcref.robust``, :math:`s = \lVert r \rVert`, with :math:`f = -\gamma / s^3` for :math:`s \ge \gamma` and
+0 below (the linear branch's derivative at :math:`s = \gamma`, as autograd takes it through the
+clamp). The sampled
 values' gradient :math:`(\bar r, \overline{S_q})` goes through the bilinear sampling
-(``aten::grid_sampler_2d_backward``, the backward of ``F.grid_sample``) into the sample points
-(and, in one call at the end for all iterations, into the query), then through the projection
-and :math:`T_k` into :math:`\bar T_k`,
+(the adjoint of ``F.grid_sample``) into the query's four neighbours and into the sample
+point, then through the projection and :math:`T_k` into :math:`\bar T_k`,
 which is added to the iterate's own gradient and carried to iteration k − 1. The
 constants' gradients are sums over the iterations, :math:`\bar P = \sum_k w_k J \bar H_k`, and
-:math:`\bar J = \sum_k \bar H_k (w_k P)^\top + \bar g_k p_k^\top` as one product at the end.
+:math:`\bar J = \sum_k \bar H_k (w_k P)^\top + \bar g_k p_k^\top`, one product per iteration.
 
 Same numbers as autograd through the plain iteration, to rounding
 (``tests/test_align.py``: every iterate and the gradients against ``tcref.bench``'s
@@ -41,28 +45,63 @@ straightforward solver, and ``gradcheck`` in float64).
 import torch
 from torch.autograd.function import once_differentiable
 
-from tcref import camera, gauss_newton
-from tcref.robust import J_huber_weight
+from tcref import gauss_newton, kernels
 
 # The entries of tcref.gauss_newton.prepare_level's system that gradients flow through.
 DIFFERENTIABLE = ("G_J", "gradient", "J_pixel", "F_r", "query", "p_r", "K_grid", "metric")
 
 
+def compiled(system):
+    """Whether the compiled loops of ``tcref.kernels`` run this system: CPU tensors, float32 or float64."""
+    F_r = system["F_r"]
+    return F_r.device.type == "cpu" and F_r.dtype in (torch.float32, torch.float64)
+
+
 def iterate(system, T, iterations, gamma):
     """``iterations`` Gauss-Newton steps from ``T`` ``(B, 4, 4)``: the list of iterates.
 
-    Differentiable with respect to ``T`` and the system's ``DIFFERENTIABLE`` tensors, by
-    :class:`UnrolledLevel` when any of them requires a gradient.
+    Differentiable with respect to ``T`` and the system's ``DIFFERENTIABLE`` tensors: on the
+    CPU by :class:`UnrolledLevel` (``tcref.kernels``), elsewhere by autograd through
+    ``tcref.gauss_newton.step``.
     """
+    if iterations == 0:
+        return []
+    if not compiled(system):
+        iterates = []
+        for _ in range(iterations):
+            T = gauss_newton.step(system, T, gamma)
+            iterates.append(T)
+        return iterates
     tensors = [system[name] for name in DIFFERENTIABLE]
-    if iterations > 0 and torch.is_grad_enabled() and any(x.requires_grad for x in [T, *tensors]):
+    if torch.is_grad_enabled() and any(x.requires_grad for x in [T, *tensors]):
         constants = {name: x for name, x in system.items() if name not in DIFFERENTIABLE}
         return list(UnrolledLevel.apply(constants, iterations, gamma, T, *tensors).unbind(0))
-    iterates = []
-    for _ in range(iterations):
-        T = gauss_newton.step(system, T, gamma)[0]
-        iterates.append(T)
-    return iterates
+    return list(_forward(system, T, iterations, gamma)[0].unbind(0))
+
+
+# Layouts the compiled loops read: per pixel, its numbers side by side. name -> permutation of the system's tensor.
+PIXEL_MAJOR = {"p_r": (0, 2, 1), "F_r": (0, 2, 1), "gradient": (0, 3, 1, 2), "query": (0, 2, 3, 1)}
+
+
+def _arrays(system, T):
+    """The system and ``T`` as the contiguous numpy arrays of ``tcref.kernels``: ``p_r`` ``(B, N, 4)``,
+    ``F_r`` ``(B, N, C)``, ``gradient`` ``(B, N, 2, C)``, ``query`` ``(B, H_q, W_q, C+1)``, the others as they are."""
+    arrays = {name: system[name].detach().permute(PIXEL_MAJOR.get(name, tuple(range(system[name].dim())))).contiguous()
+              .numpy() for name in ("p_r", "K_grid", "F_r", "gradient", "J_pixel", "G_J", "metric", "query")}
+    arrays["bound"] = system["bound"].detach().reshape(2).contiguous().numpy()
+    arrays["T_init"] = T.detach().contiguous().numpy()
+    return arrays
+
+
+def _forward(system, T, iterations, gamma):
+    """:func:`tcref.kernels.level_forward`: the iterates ``(K, B, 4, 4)``, ``H_k`` ``(K, B, 6, 6)``, ``g_k``."""
+    B = T.shape[0]
+    iterates, H, g = (T.new_empty((iterations, B) + shape) for shape in ((4, 4), (6, 6), (6,)))
+    a = _arrays(system, T)
+    kernels.level_forward(a["T_init"], a["p_r"], a["K_grid"], a["bound"], a["query"], a["F_r"], a["gradient"],
+                          a["J_pixel"], a["G_J"], a["metric"], float(system["max_step"]), float(gamma),
+                          iterates.numpy(), H.numpy(), g.numpy())
+    return iterates, H, g
 
 
 class UnrolledLevel(torch.autograd.Function):
@@ -71,82 +110,42 @@ class UnrolledLevel(torch.autograd.Function):
     @staticmethod
     def forward(ctx, constants, iterations, gamma, T, *tensors):
         system = dict(constants, **dict(zip(DIFFERENTIABLE, tensors)))
-        iterates, records = [], []
-        for _ in range(iterations):
-            T, record = gauss_newton.step(system, T, gamma)
-            iterates.append(T)
-            records.append(record)
-        ctx.system, ctx.records, ctx.gamma = system, records, gamma
-        return torch.stack(iterates)
+        iterates, H, g = _forward(system, T, iterations, gamma)
+        ctx.system, ctx.gamma, ctx.solved = system, gamma, (T.detach(), iterates, H, g)
+        return iterates
 
     @staticmethod
     @once_differentiable
     def backward(ctx, d_iterates):
-        system, records, gamma = ctx.system, ctx.records, ctx.gamma
-        needs = dict(zip(DIFFERENTIABLE, ctx.needs_input_grad[4:]))
-        G_J, gradient, J_pixel, F_r, query, p_r, K_grid = (system[name] for name in DIFFERENTIABLE[:-1])
-        B, C, N = F_r.shape
-        d = {name: torch.zeros_like(system[name]) for name in ("G_J", "gradient", "F_r", "p_r", "K_grid", "metric")
-             if needs[name]}
-        d_H, d_g, d_sampled = [None] * len(records), [None] * len(records), [None] * len(records)
-        jacobian = _update_jacobians(records, system)  # (K, B, 16, 94)
-        d_T = torch.zeros_like(d_iterates[0])  # the gradient reaching T_k from the later iterations
-        for k in reversed(range(len(records))):
-            r = records[k]
-            d_inputs = ((d_iterates[k] + d_T).reshape(B, 1, 16) @ jacobian[k])[:, 0]  # (B, 94)
-            d_T, d_H[k], d_g[k], d_metric = (x.reshape(shape) for x, shape in zip(
-                d_inputs.split((16, 36, 6, 36), 1), ((B, 4, 4), (B, 6, 6), (B, 6), (B, 6, 6))))
-            if needs["metric"]:
-                d["metric"] += d_metric
-            d_weighted_G_J = d_H[k].transpose(1, 2) @ J_pixel  # (B, 6, 2N)
-            if needs["G_J"]:
-                d["G_J"].reshape(B, 6, 2, N).addcmul_(d_weighted_G_J.reshape(B, 6, 2, N), r["w"][:, :, None])
-            d_projected = (d_g[k][:, None] @ J_pixel).reshape(B, 2, 1, N)  # (B, 2, 1, N)
-            d_weighted = torch.addcmul(gradient[:, 0] * d_projected[:, 0], gradient[:, 1], d_projected[:, 1])
-            if needs["gradient"]:
-                d["gradient"].addcmul_(d_projected, r["weighted"][:, None])  # (B, 2, C, N)
-            d_w = ((d_weighted_G_J * G_J).reshape(B, 12, N).sum(1, keepdim=True)
-                   + (d_weighted * r["residual"]).sum(1, keepdim=True))  # (B, 1, N)
-            d_robust = d_w * r["S_q"] * r["valid"]  # (B, 1, N)
-            d_residual = torch.addcmul(d_weighted * r["w"], r["residual"],
-                                       d_robust * J_huber_weight(r["residual"], gamma))  # (B, C, N)
-            d_sampled[k] = torch.cat([d_residual, d_w * r["robust"] * r["valid"]], 1)[:, :, None]  # (B, C+1, 1, N)
-            d_points = torch.ops.aten.grid_sampler_2d_backward(  # bilinear, zeros, corners; the points only
-                d_sampled[k], query, r["points"], 0, 0, True, [False, True])[1]
-            if needs["F_r"]:
-                d["F_r"] -= d_residual
-            d_xy = d_points[:, 0].transpose(1, 2) / r["z_safe"]  # (B, 2, N)
-            d_z = -(d_xy * r["grid"]).sum(1, keepdim=True) * (r["z"] >= camera.MIN_DEPTH)  # (B, 1, N)
-            d_p_q = torch.cat([d_xy, d_z], 1)  # (B, 3, N)
-            d_M = d_p_q @ p_r.transpose(1, 2)  # (B, 3, 4)
-            d_T[:, :3] += K_grid.transpose(1, 2) @ d_M
-            if needs["p_r"]:
-                d["p_r"] += r["M"].transpose(1, 2) @ d_p_q  # (B, 4, N)
-            if needs["K_grid"]:
-                d["K_grid"] += d_M @ r["T"][:, :3].transpose(1, 2)  # (B, 3, 3)
-        if needs["J_pixel"]:  # sum_k d_H_k (w_k G_J)^T + d_g_k projected_k^T, one product
-            d["J_pixel"] = torch.cat(d_H + [torch.stack(d_g, 2)], 2) @ torch.cat(
-                [r["weighted_G_J"] for r in records] + [r["projected"].transpose(1, 2) for r in records], 1)
-        if needs["query"]:  # the query's gradient of all K iterations, one call: K rows of sample points
-            d["query"] = torch.ops.aten.grid_sampler_2d_backward(
-                torch.cat(d_sampled, 2), query, torch.cat([r["points"] for r in records], 1), 0, 0, True,
-                [True, False])[0]
-        return (None, None, None, d_T, *(d.get(name) for name in DIFFERENTIABLE))
+        system, gamma, (T, iterates, H, g) = ctx.system, ctx.gamma, ctx.solved
+        jacobians = _update_jacobians(torch.cat([T[None], iterates[:-1]]), H, g, system)  # (K, B, 16, 94)
+        a = _arrays(system, T)
+        d = {name: torch.zeros(a[name].shape, dtype=T.dtype) for name in DIFFERENTIABLE}  # in the arrays' layouts
+        d_T = torch.zeros_like(T, memory_format=torch.contiguous_format)
+        kernels.level_backward(a["T_init"], a["p_r"], a["K_grid"], a["bound"], a["query"], a["F_r"], a["gradient"],
+                               a["J_pixel"], a["G_J"], float(gamma), iterates.numpy(), jacobians.contiguous().numpy(),
+                               d_iterates.contiguous().numpy(), d_T.numpy(), d["p_r"].numpy(), d["K_grid"].numpy(),
+                               d["query"].numpy(), d["F_r"].numpy(), d["gradient"].numpy(), d["J_pixel"].numpy(),
+                               d["G_J"].numpy(), d["metric"].numpy())
+        for name, order in PIXEL_MAJOR.items():  # back to the system's layouts (views)
+            d[name] = d[name].permute(tuple(order.index(i) for i in range(len(order))))
+        needs = ctx.needs_input_grad[4:]
+        return (None, None, None, d_T if ctx.needs_input_grad[3] else None,
+                *(d[name] if need else None for name, need in zip(DIFFERENTIABLE, needs)))
 
 
-def _update_jacobians(records, system):
+def _update_jacobians(T, H, g, system):
     r"""The Jacobians of every iteration's :math:`T_{k+1} = ` ``update(T_k, H_k, g_k, metric)``, by one
     batched autograd call: ``(K, B, 16, 16 + 36 + 6 + 36)``, the rows the entries of :math:`T_{k+1}`,
     the columns those of :math:`T_k, H_k, g_k` and the metric (row-major).
 
-    The recorded inputs of all K iterations, repeated 16 times, are one batch; the vector-Jacobian
-    product with the 16 unit cotangents gives the 16 rows. The iterations are then chained in
-    reverse with one ``(1, 16) × (16, 94)`` product each, instead of differentiating the ~40 small
-    operations of ``update`` once per iteration.
+    The inputs of all K iterations (``T, H, g``: ``(K, B, ...)``), repeated 16 times, are one batch;
+    the vector-Jacobian product with the 16 unit cotangents gives the 16 rows. The backward pass
+    chains the iterations with one ``(1, 16) × (16, 94)`` product each, instead of differentiating
+    the ~40 small operations of ``update`` once per iteration.
     """
-    K, (B, C, N) = len(records), system["F_r"].shape
-    inputs = [torch.stack([r[name] for r in records]) for name in ("T", "H", "g")]  # (K, B, ...) each
-    inputs.append(system["metric"].expand(K, B, 6, 6))
+    K, B = T.shape[:2]
+    inputs = [T, H, g, system["metric"].detach().expand(K, B, 6, 6)]
     with torch.enable_grad():
         leaves = [x.detach().reshape(1, K * B, *x.shape[2:]).expand(16, -1, *x.shape[2:]).reshape(
             16 * K * B, *x.shape[2:]).requires_grad_(True) for x in inputs]  # (16 K B, ...)
