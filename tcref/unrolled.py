@@ -76,7 +76,7 @@ def iterate(system, T, iterations, gamma):
     if torch.is_grad_enabled() and any(x.requires_grad for x in [T, *tensors]):
         constants = {name: x for name, x in system.items() if name not in DIFFERENTIABLE}
         return list(UnrolledLevel.apply(constants, iterations, gamma, T, *tensors).unbind(0))
-    return list(_forward(system, T, iterations, gamma)[0].unbind(0))
+    return list(_forward(_arrays(system, T), system, T, iterations, gamma)[0].unbind(0))
 
 
 # Layouts the compiled loops read: per pixel, its numbers side by side. name -> permutation of the system's tensor.
@@ -93,11 +93,11 @@ def _arrays(system, T):
     return arrays
 
 
-def _forward(system, T, iterations, gamma):
-    """:func:`tcref.kernels.level_forward`: the iterates ``(K, B, 4, 4)``, ``H_k`` ``(K, B, 6, 6)``, ``g_k``."""
+def _forward(a, system, T, iterations, gamma):
+    """:func:`tcref.kernels.level_forward` on the arrays ``a`` of :func:`_arrays`: the iterates
+    ``(K, B, 4, 4)``, ``H_k`` ``(K, B, 6, 6)``, ``g_k``."""
     B = T.shape[0]
     iterates, H, g = (T.new_empty((iterations, B) + shape) for shape in ((4, 4), (6, 6), (6,)))
-    a = _arrays(system, T)
     kernels.level_forward(a["T_init"], a["p_r"], a["K_grid"], a["bound"], a["query"], a["F_r"], a["gradient"],
                           a["J_pixel"], a["G_J"], a["metric"], float(system["max_step"]), float(gamma),
                           iterates.numpy(), H.numpy(), g.numpy())
@@ -110,16 +110,16 @@ class UnrolledLevel(torch.autograd.Function):
     @staticmethod
     def forward(ctx, constants, iterations, gamma, T, *tensors):
         system = dict(constants, **dict(zip(DIFFERENTIABLE, tensors)))
-        iterates, H, g = _forward(system, T, iterations, gamma)
-        ctx.system, ctx.gamma, ctx.solved = system, gamma, (T.detach(), iterates, H, g)
+        a = _arrays(system, T)
+        iterates, H, g = _forward(a, system, T, iterations, gamma)
+        ctx.system, ctx.gamma, ctx.arrays, ctx.solved = system, gamma, a, (T.detach(), iterates, H, g)
         return iterates
 
     @staticmethod
     @once_differentiable
     def backward(ctx, d_iterates):
-        system, gamma, (T, iterates, H, g) = ctx.system, ctx.gamma, ctx.solved
+        system, gamma, a, (T, iterates, H, g) = ctx.system, ctx.gamma, ctx.arrays, ctx.solved
         jacobians = _update_jacobians(torch.cat([T[None], iterates[:-1]]), H, g, system)  # (K, B, 16, 94)
-        a = _arrays(system, T)
         d = {name: torch.zeros(a[name].shape, dtype=T.dtype) for name in DIFFERENTIABLE}  # in the arrays' layouts
         d_T = torch.zeros_like(T, memory_format=torch.contiguous_format)
         kernels.level_backward(a["T_init"], a["p_r"], a["K_grid"], a["bound"], a["query"], a["F_r"], a["gradient"],
