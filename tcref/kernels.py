@@ -57,8 +57,9 @@ def _pixels(M, b, p_r, query, F_r, gradient, bound, gamma, w, projected, G_J=Non
     and into ``projected`` ``(2N,)`` :math:`\nabla F_r^\top w_u r_u` (x then y), both 0 for an
     invalid pixel.
 
-    Given the gradients (``d_query`` not ``None``), also the pixel's part of the chain rule of ``tcref.unrolled``, from the
-    gradients of :math:`w G_J` ``(6, 2N)`` and of ``projected`` ``(2N,)``: accumulated into
+    Given the gradients (``d_query`` not ``None``), also the pixel's part of the chain rule of
+    ``tcref.unrolled``, from the gradients of :math:`w G_J` ``(6, 2N)`` and of ``projected``
+    ``(2N,)``: accumulated into
     ``d_M`` ``(3, 4)`` and ``d_p_r``, ``d_query``, ``d_F_r``, ``d_gradient``, ``d_G_J``.
     One loop for both, so that nothing per pixel is stored between them (and numba's calls
     of a helper per pixel would cost more than the pixel's arithmetic).
@@ -248,8 +249,9 @@ def level_forward(T_init, p_r, K_grid, bound, query, F_r, gradient, J_pixel, G_J
         iterate and the system :math:`H_k, g_k` solved to reach it.
     """
     K, B = iterates.shape[0], iterates.shape[1]
-    N, C = F_r.shape[1], F_r.shape[2]
-    w, projected, w_G_J = np.empty(N, J_pixel.dtype), np.empty(2 * N, J_pixel.dtype), np.empty((6, 2 * N), J_pixel.dtype)
+    N = F_r.shape[1]
+    w, projected = np.empty(N, J_pixel.dtype), np.empty(2 * N, J_pixel.dtype)  # _pixels' outputs
+    w_G_J = np.empty((6, 2 * N), J_pixel.dtype)
     for k in range(K):
         T = T_init if k == 0 else iterates[k - 1]
         for b in range(B):
@@ -276,8 +278,9 @@ def level_backward(T_init, p_r, K_grid, bound, query, F_r, gradient, J_pixel, G_
             the gradient of ``T_init``.
     """
     K, B = iterates.shape[0], iterates.shape[1]
-    N, C = F_r.shape[1], F_r.shape[2]
-    w, projected, w_G_J = np.empty(N, J_pixel.dtype), np.empty(2 * N, J_pixel.dtype), np.empty((6, 2 * N), J_pixel.dtype)
+    N = F_r.shape[1]
+    w, projected = np.empty(N, J_pixel.dtype), np.empty(2 * N, J_pixel.dtype)  # _pixels' outputs
+    w_G_J = np.empty((6, 2 * N), J_pixel.dtype)
     d_H, d_g = np.empty((6, 6), J_pixel.dtype), np.empty(6, J_pixel.dtype)
     d_inputs = np.empty(94)
     for k in range(K - 1, -1, -1):
