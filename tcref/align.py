@@ -221,8 +221,7 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
         list of ``iterations`` poses ``T_q_r``, each ``(B, 4, 4)``, the k-th after k steps.
     """
     F_q, S_r, S_q, D_r, K_r, K_q, T = _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init)
-    system = prepare_level(F_r, S_r, D_r, K_r, F_q, S_q, K_q)
-    return unrolled.iterate(system, T, iterations, gamma)
+    return unrolled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
 
 
 def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16, 12, 8, 4),

@@ -47,109 +47,93 @@ from torch.autograd.function import once_differentiable
 
 from tcref import gauss_newton, kernels
 
-# The entries of tcref.gauss_newton.prepare_level's system that gradients flow through.
-DIFFERENTIABLE = ("G_J", "gradient", "J_pixel", "F_r", "query", "p_r", "K_grid", "metric")
+
+def compiled(F_r, D_r, K_r, K_q):
+    """Whether the compiled loops of ``tcref.kernels`` run this level: CPU tensors, float32 or float64,
+    images of at least 2×2 pixels, and no gradient asked of the depth or the intrinsics (the loops
+    differentiate with respect to the features, the saliency and ``T_init``)."""
+    return (F_r.device.type == "cpu" and F_r.dtype in (torch.float32, torch.float64) and min(F_r.shape[-2:]) >= 2
+            and not (torch.is_grad_enabled() and any(x.requires_grad for x in (D_r, K_r, K_q))))
 
 
-def compiled(system):
-    """Whether the compiled loops of ``tcref.kernels`` run this system: CPU tensors, float32 or float64."""
-    F_r = system["F_r"]
-    return F_r.device.type == "cpu" and F_r.dtype in (torch.float32, torch.float64)
+def iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma):
+    """``iterations`` Gauss-Newton steps of one level from ``T`` ``(B, 4, 4)``: the list of iterates.
 
-
-def iterate(system, T, iterations, gamma):
-    """``iterations`` Gauss-Newton steps from ``T`` ``(B, 4, 4)``: the list of iterates.
-
-    Differentiable with respect to ``T`` and the system's ``DIFFERENTIABLE`` tensors: on the
-    CPU by :class:`UnrolledLevel` (``tcref.kernels``), elsewhere by autograd through
-    ``tcref.gauss_newton.step``.
+    The arguments are ``tcref.align.align``'s, checked and cast to one dtype and device.
+    Differentiable with respect to the features, the saliency and ``T``: on the CPU by
+    :class:`UnrolledLevel` (``tcref.kernels``), elsewhere (and for gradients of the depth or
+    the intrinsics) by autograd through ``tcref.gauss_newton.step``.
     """
     if iterations == 0:
         return []
-    if not compiled(system):
+    if not compiled(F_r, D_r, K_r, K_q):
+        system = gauss_newton.prepare_level(F_r, S_r, D_r, K_r, F_q, S_q, K_q)
         iterates = []
         for _ in range(iterations):
             T = gauss_newton.step(system, T, gamma)
             iterates.append(T)
         return iterates
-    tensors = [system[name] for name in DIFFERENTIABLE]
-    if torch.is_grad_enabled() and any(x.requires_grad for x in [T, *tensors]):
-        constants = {name: x for name, x in system.items() if name not in DIFFERENTIABLE}
-        return list(UnrolledLevel.apply(constants, iterations, gamma, T, *tensors).unbind(0))
-    return list(_forward(_arrays(system, T), system, T, iterations, gamma)[0].unbind(0))
+    images = (F_r, S_r, F_q, S_q)
+    if torch.is_grad_enabled() and any(x.requires_grad for x in (T, *images)):
+        return list(UnrolledLevel.apply(iterations, gamma, D_r, K_r, K_q, T, *images).unbind(0))
+    return list(_forward(iterations, gamma, D_r, K_r, K_q, T, *images)[0].unbind(0))
 
 
-# Layouts the compiled loops read: per pixel, its numbers side by side. name -> permutation of the system's tensor.
-PIXEL_MAJOR = {"p_r": (0, 2, 1), "F_r": (0, 2, 1), "gradient": (0, 3, 1, 2), "query": (0, 2, 3, 1)}
+def _numpy(*tensors):
+    return [x.detach().contiguous().numpy() for x in tensors]
 
 
-def _arrays(system, T):
-    """The system and ``T`` as the contiguous numpy arrays of ``tcref.kernels``: ``p_r`` ``(B, N, 4)``,
-    ``F_r`` ``(B, N, C)``, ``gradient`` ``(B, N, 2, C)``, ``query`` ``(B, H_q, W_q, C+1)``, the others as they are."""
-    arrays = {name: system[name].detach().permute(PIXEL_MAJOR.get(name, tuple(range(system[name].dim())))).contiguous()
-              .numpy() for name in ("p_r", "K_grid", "F_r", "gradient", "J_pixel", "G_J", "metric", "query")}
-    arrays["bound"] = system["bound"].detach().reshape(2).contiguous().numpy()
-    arrays["T_init"] = T.detach().contiguous().numpy()
-    return arrays
-
-
-def _forward(a, system, T, iterations, gamma):
-    """:func:`tcref.kernels.level_forward` on the arrays ``a`` of :func:`_arrays`: the iterates
-    ``(K, B, 4, 4)``, ``H_k`` ``(K, B, 6, 6)``, ``g_k``."""
-    B = T.shape[0]
-    iterates, H, g = (T.new_empty((iterations, B) + shape) for shape in ((4, 4), (6, 6), (6,)))
-    kernels.level_forward(a["T_init"], a["p_r"], a["K_grid"], a["bound"], a["query"], a["F_r"], a["gradient"],
-                          a["J_pixel"], a["G_J"], a["metric"], float(system["max_step"]), float(gamma),
-                          iterates.numpy(), H.numpy(), g.numpy())
-    return iterates, H, g
+def _forward(iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q):
+    """:func:`tcref.kernels.level_forward`: the iterates ``(K, B, 4, 4)``, ``H_k`` ``(K, B, 6, 6)``,
+    ``g_k`` ``(K, B, 6)`` and the step metric ``(B, 6, 6)``."""
+    B, _, H, W = F_r.shape
+    iterates, Hs, gs = (T.new_empty((iterations, B) + shape) for shape in ((4, 4), (6, 6), (6,)))
+    metric = T.new_empty(B, 6, 6)
+    kernels.level_forward(*_numpy(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T), float(gauss_newton.MAX_STEP * max(H, W)),
+                          float(gamma), iterates.numpy(), Hs.numpy(), gs.numpy(), metric.numpy())
+    return iterates, Hs, gs, metric
 
 
 class UnrolledLevel(torch.autograd.Function):
-    """``apply(constants, iterations, gamma, T_init, *DIFFERENTIABLE)`` -> iterates ``(K, B, 4, 4)``."""
+    """``apply(iterations, gamma, D_r, K_r, K_q, T_init, F_r, S_r, F_q, S_q)`` -> iterates ``(K, B, 4, 4)``."""
 
     @staticmethod
-    def forward(ctx, constants, iterations, gamma, T, *tensors):
-        system = dict(constants, **dict(zip(DIFFERENTIABLE, tensors)))
-        a = _arrays(system, T)
-        iterates, H, g = _forward(a, system, T, iterations, gamma)
-        ctx.system, ctx.gamma, ctx.arrays, ctx.solved = system, gamma, a, (T.detach(), iterates, H, g)
+    def forward(ctx, iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q):
+        iterates, Hs, gs, metric = _forward(iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q)
+        ctx.gamma, ctx.max_step = gamma, gauss_newton.MAX_STEP * max(F_r.shape[-2:])
+        ctx.save_for_backward(D_r, K_r, K_q, T, F_r, S_r, F_q, S_q, iterates, Hs, gs, metric)
         return iterates
 
     @staticmethod
     @once_differentiable
     def backward(ctx, d_iterates):
-        system, gamma, a, (T, iterates, H, g) = ctx.system, ctx.gamma, ctx.arrays, ctx.solved
-        jacobians = _update_jacobians(torch.cat([T[None], iterates[:-1]]), H, g, system)  # (K, B, 16, 94)
-        d = {name: torch.zeros(a[name].shape, dtype=T.dtype) for name in DIFFERENTIABLE}  # in the arrays' layouts
-        d_T = torch.zeros_like(T, memory_format=torch.contiguous_format)
-        kernels.level_backward(a["T_init"], a["p_r"], a["K_grid"], a["bound"], a["query"], a["F_r"], a["gradient"],
-                               a["J_pixel"], a["G_J"], float(gamma), iterates.numpy(), jacobians.contiguous().numpy(),
-                               d_iterates.contiguous().numpy(), d_T.numpy(), d["p_r"].numpy(), d["K_grid"].numpy(),
-                               d["query"].numpy(), d["F_r"].numpy(), d["gradient"].numpy(), d["J_pixel"].numpy(),
-                               d["G_J"].numpy(), d["metric"].numpy())
-        for name, order in PIXEL_MAJOR.items():  # back to the system's layouts (views)
-            d[name] = d[name].permute(tuple(order.index(i) for i in range(len(order))))
-        needs = ctx.needs_input_grad[4:]
-        return (None, None, None, d_T if ctx.needs_input_grad[3] else None,
-                *(d[name] if need else None for name, need in zip(DIFFERENTIABLE, needs)))
+        D_r, K_r, K_q, T, F_r, S_r, F_q, S_q, iterates, Hs, gs, metric = ctx.saved_tensors
+        jacobians = _update_jacobians(torch.cat([T[None], iterates[:-1]]), Hs, gs, metric, ctx.max_step)
+        d_T = torch.zeros(T.shape, dtype=T.dtype)
+        d_images = [torch.empty(x.shape, dtype=x.dtype) for x in (F_r, S_r, F_q, S_q)]
+        kernels.level_backward(*_numpy(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T), float(ctx.gamma),
+                               *_numpy(iterates, jacobians, d_iterates), d_T.numpy(), *(x.numpy() for x in d_images))
+        needs = ctx.needs_input_grad
+        return (None, None, None, None, None, d_T if needs[5] else None,
+                *(d if need else None for d, need in zip(d_images, needs[6:])))
 
 
-def _update_jacobians(T, H, g, system):
+def _update_jacobians(T, H, g, metric, max_step):
     r"""The Jacobians of every iteration's :math:`T_{k+1} = ` ``update(T_k, H_k, g_k, metric)``, by one
-    batched autograd call: ``(K, B, 16, 16 + 36 + 6 + 36)``, the rows the entries of :math:`T_{k+1}`,
-    the columns those of :math:`T_k, H_k, g_k` and the metric (row-major).
+    batched autograd call: ``(K, B, 16, 16 + 36 + 6)``, the rows the entries of :math:`T_{k+1}`,
+    the columns those of :math:`T_k, H_k, g_k` (row-major).
 
     The inputs of all K iterations (``T, H, g``: ``(K, B, ...)``), repeated 16 times, are one batch;
     the vector-Jacobian product with the 16 unit cotangents gives the 16 rows. The backward pass
-    chains the iterations with one ``(1, 16) × (16, 94)`` product each, instead of differentiating
+    chains the iterations with one ``(1, 16) × (16, 58)`` product each, instead of differentiating
     the ~40 small operations of ``update`` once per iteration.
     """
     K, B = T.shape[:2]
-    inputs = [T, H, g, system["metric"].detach().expand(K, B, 6, 6)]
     with torch.enable_grad():
         leaves = [x.detach().reshape(1, K * B, *x.shape[2:]).expand(16, -1, *x.shape[2:]).reshape(
-            16 * K * B, *x.shape[2:]).requires_grad_(True) for x in inputs]  # (16 K B, ...)
-        T_next = gauss_newton.update(*leaves, system["max_step"])  # (16 K B, 4, 4)
+            16 * K * B, *x.shape[2:]).requires_grad_(True) for x in (T, H, g)]  # (16 K B, ...)
+        metrics = metric.reshape(1, 1, B, 6, 6).expand(16, K, B, 6, 6).reshape(16 * K * B, 6, 6)
+        T_next = gauss_newton.update(*leaves, metrics, max_step)  # (16 K B, 4, 4)
         unit = torch.eye(16, dtype=T_next.dtype, device=T_next.device)[:, None].expand(16, K * B, 16)
         grads = torch.autograd.grad(T_next, leaves, unit.reshape(16 * K * B, 4, 4))
-    return torch.cat([x.reshape(16, K, B, -1) for x in grads], -1).permute(1, 2, 0, 3)  # (K, B, 16, 94)
+    return torch.cat([x.reshape(16, K, B, -1) for x in grads], -1).permute(1, 2, 0, 3)  # (K, B, 16, 58)

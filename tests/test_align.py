@@ -313,16 +313,18 @@ def test_fast_solver_follows_the_straightforward_one():
     assert_gradients_equal(grad_fast, grad_plain, rtol=1e-9)
 
 
-@pytest.mark.parametrize("dtype, atol, rtol", [(torch.float64, 1e-12, 1e-9), (torch.float32, 5e-6, 1e-3)])
+@pytest.mark.parametrize("dtype, atol, rtol", [(torch.float64, 1e-12, 1e-9), (torch.float32, 5e-6, 2e-3)])
 def test_compiled_loops_follow_the_torch_iteration(monkeypatch, dtype, atol, rtol):
     """tcref.kernels (the CPU path) against autograd through tcref.gauss_newton.step (the path of
-    other devices): every iterate and the gradients of every feature and saliency map, over the pyramid."""
+    other devices): every iterate and the gradients of every feature and saliency map, over the pyramid.
+    float32: measured 6e-7 on the iterates and 1.0e-3 relative on the saliency of level 0 (the loops
+    accumulate in float64, the torch form in float32); 1e-12 and 3e-12 in float64."""
     scene = analytic_scene(batch=2, channels=3, T_q_r=offsets(2, 0.2, 2.0, seed=45), dtype=dtype, seed=46)
     F_r, F_q = align.image_pyramid(scene["F_r"]), align.image_pyramid(scene["F_q"])
     S_r, S_q = with_saliency(F_r, F_q, seed=47)
     pyramid = (F_r, S_r, scene["D_r"], scene["K"], F_q, S_q)
     T_compiled, grad_compiled = iterates_and_gradients(align.align_pyramid, *pyramid, iterations=(3, 3, 2, 2))
-    monkeypatch.setattr(unrolled, "compiled", lambda system: False)
+    monkeypatch.setattr(unrolled, "compiled", lambda *args: False)
     T_torch, grad_torch = iterates_and_gradients(align.align_pyramid, *pyramid, iterations=(3, 3, 2, 2))
     assert torch.allclose(T_compiled, T_torch, atol=atol, rtol=0)
     assert_gradients_equal(grad_compiled, grad_torch, rtol=rtol)
