@@ -64,203 +64,301 @@ FAST = {"contract", "reassoc", "nsz", "arcp"}
 UPPER = np.array([(i, j) for i in range(6) for j in range(i, 6)], dtype=np.int64)
 
 
-@njit(cache=True, error_model="numpy")
-def _query(F_q, b, query):
-    """``query[y, x, c] = F_q[b, c, y, x]``: a pixel's channels side by side."""
-    for y in range(F_q.shape[2]):
-        for x in range(F_q.shape[3]):
-            for c in range(F_q.shape[1]):
-                query[y, x, c] = F_q[b, c, y, x]
-
-
-@njit(cache=True, error_model="numpy")
-def _planes(pixels, out):
-    """``out[c, y, x] = pixels[y, x, c]``: the inverse of :func:`_query`."""
-    for c in range(out.shape[0]):
-        for y in range(out.shape[1]):
-            for x in range(out.shape[2]):
-                out[c, y, x] = pixels[y, x, c]
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _difference(a, b, scale, out):
+    """``out = (a - b) * scale`` for 1-d arrays (a plain loop, so that it vectorises)."""
+    scale = out.dtype.type(scale)
+    for i in range(out.shape[0]):
+        out[i] = (a[i] - b[i]) * scale
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def _constants(F_r, S_r, D_r, K_r, b, F, gradient, P, J, A, S):
+def _add_scaled(out, a, scale):
+    """``out += a * scale`` for 1-d arrays."""
+    scale = out.dtype.type(scale)
+    for i in range(out.shape[0]):
+        out[i] += a[i] * scale
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _constants(F, S_r, D_r, K_r, b, gradient, G, P, J, A, S):
     r"""The pose-independent part of a level for batch element ``b``, per reference pixel ``n``.
 
-    Reads ``F_r`` ``(B, C, H, W)``, ``S_r`` and ``D_r`` ``(B, 1, H, W)``, ``K_r`` ``(B, 3, 3)``;
-    writes (``N = H W``, row-major) ``F`` ``(N, C)`` the features, ``gradient`` ``(N, 2, C)``
-    (x, y), ``P`` ``(N, 3)`` the point :math:`D(u) K_r^{-1} [u; 1]`, ``J`` ``(N, 2, 6)`` the pixel
-    Jacobian :math:`J_{\pi}(p) [I \mid -[p]_\times]`, ``A`` ``(N, 21)`` the upper triangle of
-    :math:`J^\top G J` (``UPPER``), ``S`` ``(N,)`` :math:`S_r(u) [D(u) > 0]`. Returns the step
-    metric :math:`\frac{1}{|V|}\sum_{u \in V} J^\top J` ``(6, 6)`` over the pixels with depth
-    (``tcref.gauss_newton.step_metric``).
+    Reads ``F`` ``(N, C)`` the features of element ``b`` (``N = H W``, row-major pixels, a pixel's
+    channels side by side), ``S_r`` and ``D_r`` ``(B, 1, H, W)``, ``K_r`` ``(B, 3, 3)``; writes
+    ``gradient`` ``(2, N, C)`` (x, y: central differences, one-sided at the border, as
+    ``torch.gradient``), ``G`` ``(3, N)`` the Gram matrix :math:`\nabla F_r^\top \nabla F_r` (xx, xy,
+    yy), ``P`` ``(3, N)`` the point :math:`D(u) K_r^{-1} [u; 1]`, ``J`` ``(2, 6, N)`` the pixel
+    Jacobian :math:`J_{\pi}(p) [I \mid -[p]_\times]`, ``A`` ``(21, N)`` the upper triangle of
+    :math:`J^\top G J` (``UPPER``), ``S`` ``(N,)`` :math:`S_r(u) [D(u) > 0]`; ``J`` and ``A`` are 0
+    without depth. Returns the step metric :math:`\frac{1}{|V|}\sum_{u \in V} J^\top J` ``(6, 6)``
+    over the pixels with depth (``tcref.gauss_newton.step_metric``).
     """
-    C, H, W = F_r.shape[1], F_r.shape[2], F_r.shape[3]
-    _query(F_r, b, F.reshape(H, W, C))
+    H, W, C = D_r.shape[2], D_r.shape[3], F.shape[1]
+    rows, g_x, g_y = F.reshape(H, W * C), gradient[0].reshape(H, W * C), gradient[1].reshape(H, W * C)
+    for v in range(H):  # a row of W C numbers at a time
+        v0, v1 = max(v - 1, 0), min(v + 1, H - 1)
+        _difference(rows[v1], rows[v0], 1.0 / (v1 - v0), g_y[v])
+        _difference(rows[v][2 * C:], rows[v][:-2 * C], 0.5, g_x[v][C:-C])
+        _difference(rows[v][C:2 * C], rows[v][:C], 1.0, g_x[v][:C])  # one-sided at the left and right border
+        _difference(rows[v][-C:], rows[v][-2 * C:-C], 1.0, g_x[v][-C:])
+    for n in range(H * W):
+        G_xx, G_xy, G_yy = 0.0, 0.0, 0.0
+        for c in range(C):
+            G_xx += gradient[0, n, c] * gradient[0, n, c]
+            G_xy += gradient[0, n, c] * gradient[1, n, c]
+            G_yy += gradient[1, n, c] * gradient[1, n, c]
+        G[0, n], G[1, n], G[2, n] = G_xx, G_xy, G_yy
     fx, fy, cx, cy = K_r[b, 0, 0], K_r[b, 1, 1], K_r[b, 0, 2], K_r[b, 1, 2]
-    metric, count = np.zeros((6, 6)), 0
-    Jn = np.empty((2, 6))
+    count = 0.0
+    # the pixel's 2-d views (H, W): loops without branches over them, so that they vectorise
+    depth, saliency, x_, y_, z_ = D_r[b, 0], S_r[b, 0], P[0].reshape(H, W), P[1].reshape(H, W), P[2].reshape(H, W)
+    S_, J_x, J_y = S.reshape(H, W), J[0].reshape(6, H, W), J[1].reshape(6, H, W)
     for v in range(H):
         for u in range(W):
-            n = v * W + u
-            # torch.gradient: central differences, one-sided at the border
-            u0, u1, v0, v1 = max(u - 1, 0), min(u + 1, W - 1), max(v - 1, 0), min(v + 1, H - 1)
-            scale_x, scale_y = 1.0 / (u1 - u0), 1.0 / (v1 - v0)
-            n_x0, n_x1, n_y0, n_y1 = v * W + u0, v * W + u1, v0 * W + u, v1 * W + u
-            G_xx, G_xy, G_yy = 0.0, 0.0, 0.0
-            for c in range(C):
-                gradient[n, 0, c] = (np.float64(F[n_x1, c]) - F[n_x0, c]) * scale_x
-                gradient[n, 1, c] = (np.float64(F[n_y1, c]) - F[n_y0, c]) * scale_y
-            for c in range(C):
-                gx, gy = np.float64(gradient[n, 0, c]), np.float64(gradient[n, 1, c])  # as stored
-                G_xx += gx * gx
-                G_xy += gx * gy
-                G_yy += gy * gy
-            d = np.float64(D_r[b, 0, v, u])
-            P[n, 0], P[n, 1], P[n, 2] = (u - cx) / fx * d, (v - cy) / fy * d, d
-            S[n] = S_r[b, 0, v, u] if d > 0 else 0.0
-            x, y, z = np.float64(P[n, 0]), np.float64(P[n, 1]), np.float64(P[n, 2])
-            z_inv = 1 / max(z, MIN_DEPTH)
+            d = np.float64(depth[v, u])
+            valid = 1.0 if d > 0 else 0.0
+            count += valid
+            x_[v, u], y_[v, u], z_[v, u] = (u - cx) / fx * d, (v - cy) / fy * d, d
+            S_[v, u] = saliency[v, u] * valid
+            x, y, z = np.float64(x_[v, u]), np.float64(y_[v, u]), np.float64(z_[v, u])  # as stored
+            z_inv = valid / max(z, MIN_DEPTH)
             # J_project (tcref.camera), then row j of -J_p [p]x is p x (row j of J_p)
-            a0, a1, a2 = fx * z_inv, 0.0, -fx * x * z_inv * z_inv
-            e0, e1, e2 = 0.0, fy * z_inv, -fy * y * z_inv * z_inv
-            Jn[0, 0], Jn[0, 1], Jn[0, 2] = a0, a1, a2
-            Jn[1, 0], Jn[1, 1], Jn[1, 2] = e0, e1, e2
-            Jn[0, 3], Jn[0, 4], Jn[0, 5] = y * a2 - z * a1, z * a0 - x * a2, x * a1 - y * a0
-            Jn[1, 3], Jn[1, 4], Jn[1, 5] = y * e2 - z * e1, z * e0 - x * e2, x * e1 - y * e0
-            m = 0
-            for i in range(6):
-                J[n, 0, i], J[n, 1, i] = Jn[0, i], Jn[1, i]
-                G_J_x, G_J_y = G_xx * Jn[0, i] + G_xy * Jn[1, i], G_xy * Jn[0, i] + G_yy * Jn[1, i]
-                for j in range(i, 6):  # UPPER's order
-                    A[n, m] = G_J_x * Jn[0, j] + G_J_y * Jn[1, j]
-                    m += 1
-            if d > 0:
-                count += 1
-                for i in range(6):
-                    for j in range(6):
-                        metric[i, j] += Jn[0, i] * Jn[0, j] + Jn[1, i] * Jn[1, j]
-    return metric / max(count, 1)
+            a0, a2 = fx * z_inv, -fx * x * z_inv * z_inv
+            e1, e2 = fy * z_inv, -fy * y * z_inv * z_inv
+            J_x[0, v, u], J_x[1, v, u], J_x[2, v, u] = a0, 0.0, a2
+            J_x[3, v, u], J_x[4, v, u], J_x[5, v, u] = y * a2, z * a0 - x * a2, -y * a0
+            J_y[0, v, u], J_y[1, v, u], J_y[2, v, u] = 0.0, e1, e2
+            J_y[3, v, u], J_y[4, v, u], J_y[5, v, u] = y * e2 - z * e1, -x * e2, x * e1
+    metric = np.zeros((6, 6))
+    for m in range(21):  # A_ij = J_x,i (G_xx J_x,j + G_xy J_y,j) + J_y,i (G_xy J_x,j + G_yy J_y,j)
+        i, j = UPPER[m, 0], UPPER[m, 1]
+        total = 0.0
+        for n in range(H * W):
+            A[m, n] = (J[0, i, n] * (G[0, n] * J[0, j, n] + G[1, n] * J[1, j, n])
+                       + J[1, i, n] * (G[1, n] * J[0, j, n] + G[2, n] * J[1, j, n]))
+            total += J[0, i, n] * J[0, j, n] + J[1, i, n] * J[1, j, n]
+        metric[i, j] = metric[j, i] = total / max(count, 1.0)
+    return metric
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
-def _pixels(M, F, gradient, P, J, A, S, query, saliency, gamma, H, g, d_H=None, d_g=None, d_M=None, d_F=None,
-            d_gradient=None, w_out=None, d_S=None, d_query=None, d_saliency=None):
-    r"""One iteration's pass over the reference pixels at ``M = K_q T[:3]`` ``(3, 4)``.
+def _constants_backward(J, gradient, d_A, d_gradient, d_S, D_r, b, d_F, d_S_r):
+    r"""The gradients of :func:`_constants`' outputs ``d_A`` ``(21, N)``, ``d_gradient`` (overwritten)
+    and ``d_S``, into ``d_F`` ``(N, C)`` (accumulated: it holds the residuals' part) and
+    ``d_S_r[b]`` ``(1, H, W)`` (written).
 
-    Forward, per valid pixel ``n``: the warp to :math:`u' = \pi(M [p; 1])`, the bilinear
-    sample of ``query`` ``(H_q, W_q, C)`` and ``saliency`` ``(H_q, W_q)`` at :math:`u'` (as
-    ``F.grid_sample`` with ``align_corners=True``, zeros outside), the residual
-    :math:`r = F_q(u') - F_r(u)`, the Huber weight, and :math:`w_u = S_r S_q(u') w_\gamma(r)`;
-    accumulated into ``H`` ``(21,)`` (``UPPER``) :math:`\sum w_u A_u` and ``g`` ``(6,)``
-    :math:`\sum w_u J^\top \nabla F_r^\top r`. The constants are :func:`_constants`'.
+    :math:`A = J^\top G J` with :math:`G = [g_x^\top g_x,\ g_x^\top g_y;\ g_x^\top g_y,\ g_y^\top g_y]`
+    gives :math:`\bar g_x \mathrel{+}= 2 \bar G_{xx} g_x + \bar G_{xy} g_y` (and y alike); then the
+    adjoint of the central differences carries :math:`\bar\nabla F_r` into :math:`\bar F_r`.
+    """
+    H, W, C = D_r.shape[2], D_r.shape[3], d_F.shape[1]
+    for v in range(H):
+        for u in range(W):
+            d_S_r[b, 0, v, u] = d_S[v * W + u] if D_r[b, 0, v, u] > 0 else 0.0
+    d_G = np.zeros((3, H * W))  # xx, xy, yy
+    for m in range(21):  # A_ij = J_x,i (G_xx J_x,j + G_xy J_y,j) + J_y,i (G_xy J_x,j + G_yy J_y,j)
+        i, j = UPPER[m, 0], UPPER[m, 1]
+        for n in range(H * W):
+            d_G[0, n] += d_A[m, n] * J[0, i, n] * J[0, j, n]
+            d_G[1, n] += d_A[m, n] * (J[0, i, n] * J[1, j, n] + J[1, i, n] * J[0, j, n])
+            d_G[2, n] += d_A[m, n] * J[1, i, n] * J[1, j, n]
+    for n in range(H * W):
+        d_G_xx, d_G_xy, d_G_yy = d_F.dtype.type(2 * d_G[0, n]), d_F.dtype.type(d_G[1, n]), d_F.dtype.type(2 * d_G[2, n])
+        for c in range(C):
+            gx, gy = gradient[0, n, c], gradient[1, n, c]
+            d_gradient[0, n, c] += d_G_xx * gx + d_G_xy * gy
+            d_gradient[1, n, c] += d_G_xy * gx + d_G_yy * gy
+    rows, d_x, d_y = d_F.reshape(H, W * C), d_gradient[0].reshape(H, W * C), d_gradient[1].reshape(H, W * C)
+    for v in range(H):  # the adjoint of _constants' differences, a row at a time
+        v0, v1 = max(v - 1, 0), min(v + 1, H - 1)
+        _add_scaled(rows[v1], d_y[v], 1.0 / (v1 - v0))
+        _add_scaled(rows[v0], d_y[v], -1.0 / (v1 - v0))
+        _add_scaled(rows[v][2 * C:], d_x[v][C:-C], 0.5)
+        _add_scaled(rows[v][:-2 * C], d_x[v][C:-C], -0.5)
+        _add_scaled(rows[v][C:2 * C], d_x[v][:C], 1.0)
+        _add_scaled(rows[v][:C], d_x[v][:C], -1.0)
+        _add_scaled(rows[v][-C:], d_x[v][-C:], 1.0)
+        _add_scaled(rows[v][-2 * C:-C], d_x[v][-C:], -1.0)
 
-    Given the gradients ``d_H`` ``(21,)`` (each entry that of both (i, j) and (j, i)) and
-    ``d_g`` ``(6,)`` (``d_query`` not ``None``), also the pixel's part of the chain rule
-    (``tcref.unrolled``), accumulated into ``d_M`` ``(3, 4)`` and the gradients of the
-    constants and of the query, shaped as they are. One loop for both, so that nothing per
-    pixel is stored between them (and numba's calls of a helper per pixel would cost more
-    than the pixel's arithmetic).
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _footprint(ix, iy, H_q, W_q):
+    r"""The bilinear footprint of the query point ``(ix, iy)`` (pixels), as ``F.grid_sample`` with
+    ``align_corners=True`` and zero padding samples it: the column and row weights ``wx0, wx1, wy0,
+    wy1`` (0 for a neighbour outside the query), the neighbours' indicators of being inside
+    ``in_x0, in_x1, in_y0, in_y1`` (the weights' slopes) and their indices, clamped into the image,
+    ``xa, xb, ya, yb``. Finite for any point (clamped first)."""
+    ix, iy = min(max(ix, -1.0), W_q + 0.0), min(max(iy, -1.0), H_q + 0.0)
+    x0, y0 = math.floor(ix), math.floor(iy)
+    tx, ty = ix - x0, iy - y0
+    in_x0, in_x1 = 1.0 if (x0 >= 0) & (x0 <= W_q - 1) else 0.0, 1.0 if (x0 >= -1) & (x0 <= W_q - 2) else 0.0
+    in_y0, in_y1 = 1.0 if (y0 >= 0) & (y0 <= H_q - 1) else 0.0, 1.0 if (y0 >= -1) & (y0 <= H_q - 2) else 0.0
+    xa, xb = min(max(int(x0), 0), W_q - 1), min(max(int(x0) + 1, 0), W_q - 1)
+    ya, yb = min(max(int(y0), 0), H_q - 1), min(max(int(y0) + 1, 0), H_q - 1)
+    return ((1.0 - tx) * in_x0, tx * in_x1, (1.0 - ty) * in_y0, ty * in_y1, in_x0, in_x1, in_y0, in_y1,
+            xa, xb, ya, yb)
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _warp(M, P, H_q, W_q, u, z_safe, corner, step, weights, valid):
+    r"""Every reference pixel's warp at ``M = K_q T[:3]`` ``(3, 4)``, and its bilinear footprint.
+
+    Per pixel ``n``, written: ``u`` ``(2, N)`` its query pixel :math:`u' = (x, y) / z` of
+    :math:`(x, y, z) = M [p; 1]`, ``z_safe`` ``(N,)`` :math:`\max(z, \text{MIN\_DEPTH})`,
+    ``valid`` ``(N,)`` 1 or 0 (depth, in front of the query camera, inside the query within
+    ``INSIDE_TOLERANCE``: ``tcref.warp``), ``corner`` ``(N,)`` the flat index of the top-left
+    neighbour and ``step`` ``(2, N)`` the flat offsets of the right and the lower one (0 where
+    clamped to the border), ``weights`` ``(4, N)`` of the neighbours 00, 01, 10, 11
+    (:func:`_footprint`). One loop without branches over the pixels, so that it vectorises.
+    """
+    m00, m01, m02, m03 = M[0, 0], M[0, 1], M[0, 2], M[0, 3]
+    m10, m11, m12, m13 = M[1, 0], M[1, 1], M[1, 2], M[1, 3]
+    m20, m21, m22, m23 = M[2, 0], M[2, 1], M[2, 2], M[2, 3]
+    for n in range(P.shape[1]):
+        x = m00 * P[0, n] + m01 * P[1, n] + m02 * P[2, n] + m03
+        y = m10 * P[0, n] + m11 * P[1, n] + m12 * P[2, n] + m13
+        z = m20 * P[0, n] + m21 * P[1, n] + m22 * P[2, n] + m23
+        zs = max(z, MIN_DEPTH)
+        ix, iy = x / zs, y / zs
+        inside = ((P[2, n] > 0) & (z > MIN_DEPTH) & (-INSIDE_TOLERANCE <= ix) & (ix <= W_q - 1 + INSIDE_TOLERANCE)
+                  & (-INSIDE_TOLERANCE <= iy) & (iy <= H_q - 1 + INSIDE_TOLERANCE))
+        u[0, n], u[1, n], z_safe[n], valid[n] = ix, iy, zs, 1.0 if inside else 0.0
+        wx0, wx1, wy0, wy1, _, _, _, _, xa, xb, ya, yb = _footprint(ix, iy, H_q, W_q)
+        weights[0, n], weights[1, n], weights[2, n], weights[3, n] = wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1
+        corner[n], step[0, n], step[1, n] = ya * W_q + xa, xb - xa, (yb - ya) * W_q
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _sample(F, gradient, query, saliency, corner, step, weights, valid, squared, projected, S_q, r=None):
+    r"""The residual of every valid pixel: the bilinear sample of ``query`` ``(H_q W_q, C)`` and
+    ``saliency`` ``(H_q W_q,)`` over :func:`_warp`'s footprint, :math:`r = F_q(u') - F_r(u)`.
+
+    Written per pixel: ``squared`` ``(N,)`` :math:`\lVert r \rVert^2`, ``projected`` ``(2, N)``
+    :math:`\nabla F_r^\top r` (x, y), ``S_q`` ``(N,)`` :math:`S_q(u')`, all 0 for an invalid pixel,
+    and, if given, ``r`` ``(N, C)``. The channel loops run in the inputs' dtype (as many vector
+    lanes as it allows).
     """
     N, C = F.shape[0], F.shape[1]
-    H_q, W_q = saliency.shape[0], saliency.shape[1]
-    r, d_r = np.empty(C, F.dtype), np.empty(C, F.dtype)  # the channel loops run in the inputs' dtype
     for n in range(N):
-        if w_out is not None:
-            w_out[n] = 0.0
-        if not P[n, 2] > 0:
-            continue  # no depth: S = 0 and A = 0, J = 0 in effect
-        x = M[0, 0] * P[n, 0] + M[0, 1] * P[n, 1] + M[0, 2] * P[n, 2] + M[0, 3]
-        y = M[1, 0] * P[n, 0] + M[1, 1] * P[n, 1] + M[1, 2] * P[n, 2] + M[1, 3]
-        z = M[2, 0] * P[n, 0] + M[2, 1] * P[n, 1] + M[2, 2] * P[n, 2] + M[2, 3]
-        z_safe = max(z, MIN_DEPTH)
-        ix, iy = x / z_safe, y / z_safe  # query pixel coordinates
-        if not (-INSIDE_TOLERANCE <= ix <= W_q - 1 + INSIDE_TOLERANCE
-                and -INSIDE_TOLERANCE <= iy <= H_q - 1 + INSIDE_TOLERANCE and z > MIN_DEPTH):
-            continue  # not valid (tcref.warp): w = 0, no gradient
-        # the bilinear sample: four neighbours, those outside the query weighted 0 (at a clamped index)
-        x0, y0 = int(math.floor(ix)), int(math.floor(iy))
-        tx, ty = ix - x0, iy - y0
-        in_x0, in_x1 = (1.0 if 0 <= x0 < W_q else 0.0), (1.0 if 0 <= x0 + 1 < W_q else 0.0)
-        in_y0, in_y1 = (1.0 if 0 <= y0 < H_q else 0.0), (1.0 if 0 <= y0 + 1 < H_q else 0.0)
-        wx0, wx1, wy0, wy1 = (1.0 - tx) * in_x0, tx * in_x1, (1.0 - ty) * in_y0, ty * in_y1
-        xa, xb = min(max(x0, 0), W_q - 1), min(max(x0 + 1, 0), W_q - 1)
-        ya, yb = min(max(y0, 0), H_q - 1), min(max(y0 + 1, 0), H_q - 1)
-        w00, w01, w10, w11 = wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1
-        # the channel loops in the inputs' dtype (as many vector lanes as it allows): v.. are the weights
-        v00, v01, v10, v11 = F.dtype.type(w00), F.dtype.type(w01), F.dtype.type(w10), F.dtype.type(w11)
-        squared, projected_x, projected_y = F.dtype.type(0), F.dtype.type(0), F.dtype.type(0)
-        for c in range(C):
-            sample = (v00 * query[ya, xa, c] + v01 * query[ya, xb, c]) + (v10 * query[yb, xa, c] + v11 * query[yb, xb, c])
-            r_c = sample - F[n, c]
-            squared += r_c * r_c
-            projected_x += gradient[n, 0, c] * r_c
-            projected_y += gradient[n, 1, c] * r_c
-            if d_query is not None:  # kept for the backward part
-                r[c] = r_c
-        S_q = (w00 * saliency[ya, xa] + w01 * saliency[ya, xb]) + (w10 * saliency[yb, xa] + w11 * saliency[yb, xb])
-        robust = gamma / math.sqrt(max(squared, gamma * gamma))
-        w = S[n] * S_q * robust
-        if d_query is None:  # forward
-            for m in range(21):
-                H[m] += w * A[n, m]
-            for i in range(6):
-                g[i] += w * (J[n, 0, i] * projected_x + J[n, 1, i] * projected_y)
+        squared[n], projected[0, n], projected[1, n], S_q[n] = 0.0, 0.0, 0.0, 0.0
+        if valid[n] == 0.0:
             continue
-        # H = sum w A, g = sum w J^T (gradient^T r): the gradients of w, A and the projections
-        d_w, J_d_g_x, J_d_g_y = 0.0, 0.0, 0.0
-        w_out[n] = w  # for the gradient of A_u, sum_k w_k d_H_k (level_backward)
-        for m in range(21):
-            d_w += d_H[m] * A[n, m]
-        for i in range(6):
-            J_d_g_x += J[n, 0, i] * d_g[i]
-            J_d_g_y += J[n, 1, i] * d_g[i]
-        d_w += J_d_g_x * projected_x + J_d_g_y * projected_y
-        d_projected_x, d_projected_y = F.dtype.type(w * J_d_g_x), F.dtype.type(w * J_d_g_y)
-        # w = S_r S_q w_gamma(r): d w_gamma / d r = f r, f = -gamma / s^3 above the threshold
-        d_S[n] += d_w * S_q * robust
-        d_S_q = d_w * S[n] * robust
-        f = -gamma / (squared * math.sqrt(squared)) if squared >= gamma * gamma else 0.0
-        d_robust_r = F.dtype.type(d_w * S[n] * S_q * f)
-        d_x, d_y = F.dtype.type(0), F.dtype.type(0)
-        s_x0, s_x1, s_y0, s_y1 = F.dtype.type(in_x0), F.dtype.type(in_x1), F.dtype.type(in_y0), F.dtype.type(in_y1)
-        u_x0, u_x1, u_y0, u_y1 = F.dtype.type(wx0), F.dtype.type(wx1), F.dtype.type(wy0), F.dtype.type(wy1)
-        for c in range(C):  # one simple loop per array written, so that each vectorises
-            d_r[c] = gradient[n, 0, c] * d_projected_x + gradient[n, 1, c] * d_projected_y + d_robust_r * r[c]
-            # the sample's slope (each neighbour's weight's), for the gradient of u'
-            q00, q01, q10, q11 = query[ya, xa, c], query[ya, xb, c], query[yb, xa, c], query[yb, xb, c]
-            d_x += d_r[c] * (u_y0 * (s_x1 * q01 - s_x0 * q00) + u_y1 * (s_x1 * q11 - s_x0 * q10))
-            d_y += d_r[c] * (s_y1 * (u_x0 * q10 + u_x1 * q11) - s_y0 * (u_x0 * q00 + u_x1 * q01))
+        i00 = corner[n]
+        i01, i10 = i00 + step[0, n], i00 + step[1, n]
+        i11 = i10 + step[0, n]
+        v00, v01, v10, v11 = (F.dtype.type(weights[0, n]), F.dtype.type(weights[1, n]),
+                              F.dtype.type(weights[2, n]), F.dtype.type(weights[3, n]))
+        s, p_x, p_y = F.dtype.type(0), F.dtype.type(0), F.dtype.type(0)
         for c in range(C):
-            d_gradient[n, 0, c] += d_projected_x * r[c]
-            d_gradient[n, 1, c] += d_projected_y * r[c]
+            r_c = (v00 * query[i00, c] + v01 * query[i01, c]) + (v10 * query[i10, c] + v11 * query[i11, c]) - F[n, c]
+            s += r_c * r_c
+            p_x += gradient[0, n, c] * r_c
+            p_y += gradient[1, n, c] * r_c
+            if r is not None:
+                r[n, c] = r_c
+        squared[n], projected[0, n], projected[1, n] = s, p_x, p_y
+        S_q[n] = (v00 * saliency[i00] + v01 * saliency[i01]) + (v10 * saliency[i10] + v11 * saliency[i11])
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _weigh(S, S_q, squared, projected, gamma, w, weighted):
+    r""":math:`w_u = S_r(u)\, S_q(u')\, w_\gamma(r_u)` ``(N,)`` (0 for an invalid pixel, whose ``S_q`` is 0)
+    and ``weighted`` ``(2, N)`` :math:`w_u \nabla F_r^\top r_u`, the Huber weight
+    :math:`w_\gamma = \gamma / \max(\lVert r \rVert, \gamma)` of ``tcref.robust``."""
+    for n in range(S.shape[0]):
+        w[n] = S[n] * S_q[n] * (gamma / math.sqrt(max(squared[n], gamma * gamma)))
+        weighted[0, n], weighted[1, n] = w[n] * projected[0, n], w[n] * projected[1, n]
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _weigh_backward(S, S_q, squared, projected, w, gamma, d_w, J_d_g, d_S, d_S_q, d_projected, d_robust):
+    r"""The backward pass of :func:`_weigh` and of :math:`H, g`: from ``d_w`` ``(N,)``
+    :math:`\langle \bar H, A_u \rangle` and ``J_d_g`` ``(2, N)`` :math:`J_{\text{pixel}}\, \bar g`,
+    written: ``d_S_q``, ``d_projected`` ``(2, N)`` and ``d_robust`` ``(N,)``
+    :math:`\bar w\, S_r S_q f` (:math:`\partial w_\gamma / \partial r = f\, r`); accumulated: ``d_S``.
+    """
+    for n in range(S.shape[0]):
+        d_weight = d_w[n] + J_d_g[0, n] * projected[0, n] + J_d_g[1, n] * projected[1, n]  # the gradient of w_u
+        robust = gamma / math.sqrt(max(squared[n], gamma * gamma))
+        f = -gamma / (squared[n] * math.sqrt(squared[n])) if squared[n] >= gamma * gamma else 0.0
+        d_projected[0, n], d_projected[1, n] = w[n] * J_d_g[0, n], w[n] * J_d_g[1, n]
+        d_S[n] += d_weight * S_q[n] * robust
+        d_S_q[n] = d_weight * S[n] * robust
+        d_robust[n] = d_weight * S[n] * S_q[n] * f
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _sample_backward(gradient, query, saliency, u, H_q, W_q, corner, step, weights, valid, r, d_projected, d_robust,
+                     d_S_q, d_F, d_gradient, d_query, d_saliency, d_u):
+    r"""The backward pass of :func:`_sample`: per valid pixel, :math:`\bar r = \nabla F_r\, \bar p +
+    \bar\rho\, r` (``d_projected`` :math:`\bar p`, ``d_robust`` :math:`\bar\rho`), accumulated into
+    ``d_F`` (:math:`-\bar r`), ``d_gradient`` (:math:`\bar p\, r^\top`), ``d_query`` and ``d_saliency``
+    (the sample's adjoint: the four neighbours, weighted); written: ``d_u`` ``(2, N)`` the gradient
+    of :math:`u'` (the neighbours' values times the weights' slopes, :func:`_footprint`). One simple loop per array
+    written, so that each vectorises.
+    """
+    N, C = d_F.shape[0], d_F.shape[1]
+    d_r = np.empty(C, d_F.dtype)
+    for n in range(N):
+        d_u[0, n], d_u[1, n] = 0.0, 0.0
+        if valid[n] == 0.0:
+            continue
+        i00 = corner[n]
+        i01, i10 = i00 + step[0, n], i00 + step[1, n]
+        i11 = i10 + step[0, n]
+        real = d_F.dtype.type
+        d_p_x, d_p_y, d_rho = real(d_projected[0, n]), real(d_projected[1, n]), real(d_robust[n])
+        v00, v01, v10, v11 = real(weights[0, n]), real(weights[1, n]), real(weights[2, n]), real(weights[3, n])
+        # the weights' derivatives with respect to u'_x (x..) and u'_y (y..)
+        wx0, wx1, wy0, wy1, in_x0, in_x1, in_y0, in_y1, _, _, _, _ = _footprint(u[0, n], u[1, n], H_q, W_q)
+        x00, x01, x10, x11 = real(-wy0 * in_x0), real(wy0 * in_x1), real(-wy1 * in_x0), real(wy1 * in_x1)
+        y00, y01, y10, y11 = real(-in_y0 * wx0), real(-in_y0 * wx1), real(in_y1 * wx0), real(in_y1 * wx1)
+        d_x, d_y = real(0), real(0)
+        for c in range(C):
+            d_r[c] = gradient[0, n, c] * d_p_x + gradient[1, n, c] * d_p_y + d_rho * r[n, c]
+            q00, q01, q10, q11 = query[i00, c], query[i01, c], query[i10, c], query[i11, c]
+            d_x += d_r[c] * ((x00 * q00 + x01 * q01) + (x10 * q10 + x11 * q11))
+            d_y += d_r[c] * ((y00 * q00 + y01 * q01) + (y10 * q10 + y11 * q11))
+        for c in range(C):
+            d_gradient[0, n, c] += d_p_x * r[n, c]
+            d_gradient[1, n, c] += d_p_y * r[n, c]
         for c in range(C):
             d_F[n, c] -= d_r[c]
-        # the sample's adjoint: into the four neighbours
         for c in range(C):
-            d_query[ya, xa, c] += v00 * d_r[c]
+            d_query[i00, c] += v00 * d_r[c]
         for c in range(C):
-            d_query[ya, xb, c] += v01 * d_r[c]
+            d_query[i01, c] += v01 * d_r[c]
         for c in range(C):
-            d_query[yb, xa, c] += v10 * d_r[c]
+            d_query[i10, c] += v10 * d_r[c]
         for c in range(C):
-            d_query[yb, xb, c] += v11 * d_r[c]
-        q00, q01, q10, q11 = saliency[ya, xa], saliency[ya, xb], saliency[yb, xa], saliency[yb, xb]
-        d_saliency[ya, xa] += w00 * d_S_q
-        d_saliency[ya, xb] += w01 * d_S_q
-        d_saliency[yb, xa] += w10 * d_S_q
-        d_saliency[yb, xb] += w11 * d_S_q
-        d_x += d_S_q * (wy0 * (in_x1 * q01 - in_x0 * q00) + wy1 * (in_x1 * q11 - in_x0 * q10))
-        d_y += d_S_q * (in_y1 * (wx0 * q10 + wx1 * q11) - in_y0 * (wx0 * q00 + wx1 * q01))
-        # u' = (x, y) / z
-        d_x, d_y = d_x / z_safe, d_y / z_safe
-        d_z = -(d_x * ix + d_y * iy)
+            d_query[i11, c] += v11 * d_r[c]
+        d = real(d_S_q[n])
+        d_saliency[i00] += v00 * d
+        d_saliency[i01] += v01 * d
+        d_saliency[i10] += v10 * d
+        d_saliency[i11] += v11 * d
+        q00, q01, q10, q11 = saliency[i00], saliency[i01], saliency[i10], saliency[i11]
+        d_u[0, n] = d_x + d * ((x00 * q00 + x01 * q01) + (x10 * q10 + x11 * q11))
+        d_u[1, n] = d_y + d * ((y00 * q00 + y01 * q01) + (y10 * q10 + y11 * q11))
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _warp_backward(P, u, z_safe, d_u):
+    r"""The gradient of ``M`` ``(3, 4)`` from that of every :math:`u' = (x, y) / z` (``d_u`` ``(2, N)``,
+    0 for an invalid pixel), :math:`(x, y, z) = M [p; 1]`."""
+    d_M = np.zeros((3, 4))
+    for n in range(P.shape[1]):
+        d_x, d_y = d_u[0, n] / z_safe[n], d_u[1, n] / z_safe[n]
+        d_z = -(d_x * u[0, n] + d_y * u[1, n])
         for j in range(3):
-            d_M[0, j] += d_x * P[n, j]
-            d_M[1, j] += d_y * P[n, j]
-            d_M[2, j] += d_z * P[n, j]
+            d_M[0, j] += d_x * P[j, n]
+            d_M[1, j] += d_y * P[j, n]
+            d_M[2, j] += d_z * P[j, n]
         d_M[0, 3] += d_x
         d_M[1, 3] += d_y
         d_M[2, 3] += d_z
+    return d_M
 
 
 @njit(cache=True, error_model="numpy")
@@ -342,53 +440,17 @@ def _update(T, b, H, g, metric, max_step, T_next):
             T_next[b, i, j] = total
 
 
-@njit(cache=True, error_model="numpy", fastmath=FAST)
-def _constants_backward(J, gradient, d_A, d_gradient, d_F, d_S, D_r, b, d_F_r, d_S_r):
-    r"""The gradients of :func:`_constants`' outputs (``d_A``, ``d_gradient``, ``d_F``, ``d_S``), into
-    ``d_F_r[b]`` ``(C, H, W)`` and ``d_S_r[b]`` ``(1, H, W)`` (written; ``d_F`` is overwritten).
-
-    :math:`A = J^\top G J` with :math:`G = [g_x^\top g_x,\ g_x^\top g_y;\ g_x^\top g_y,\ g_y^\top g_y]`
-    gives :math:`\bar g_x \mathrel{+}= 2 \bar G_{xx} g_x + \bar G_{xy} g_y` (and y alike); then the
-    adjoint of the central differences carries :math:`\bar\nabla F_r` into :math:`\bar F_r`.
-    """
-    C, H, W = d_F_r.shape[1], d_F_r.shape[2], d_F_r.shape[3]
-    for v in range(H):
-        for u in range(W):
-            n = v * W + u
-            d_S_r[b, 0, v, u] = d_S[n] if D_r[b, 0, v, u] > 0 else 0.0
-            d_G_xx, d_G_xy, d_G_yy, m = 0.0, 0.0, 0.0, 0
-            for i in range(6):
-                for j in range(i, 6):  # UPPER's order
-                    d_G_xx += d_A[n, m] * J[n, 0, i] * J[n, 0, j]
-                    d_G_xy += d_A[n, m] * (J[n, 0, i] * J[n, 1, j] + J[n, 1, i] * J[n, 0, j])
-                    d_G_yy += d_A[n, m] * J[n, 1, i] * J[n, 1, j]
-                    m += 1
-            u0, u1, v0, v1 = max(u - 1, 0), min(u + 1, W - 1), max(v - 1, 0), min(v + 1, H - 1)
-            scale_x, scale_y = 1.0 / (u1 - u0), 1.0 / (v1 - v0)
-            n_x0, n_x1, n_y0, n_y1 = v * W + u0, v * W + u1, v0 * W + u, v1 * W + u
-            for c in range(C):
-                gx, gy = gradient[n, 0, c], gradient[n, 1, c]
-                d_gradient[n, 0, c] = (d_gradient[n, 0, c] + 2 * d_G_xx * gx + d_G_xy * gy) * scale_x
-                d_gradient[n, 1, c] = (d_gradient[n, 1, c] + d_G_xy * gx + 2 * d_G_yy * gy) * scale_y
-            for c in range(C):
-                d_F[n_x1, c] += d_gradient[n, 0, c]
-            for c in range(C):
-                d_F[n_x0, c] -= d_gradient[n, 0, c]
-            for c in range(C):
-                d_F[n_y1, c] += d_gradient[n, 1, c]
-            for c in range(C):
-                d_F[n_y0, c] -= d_gradient[n, 1, c]
-    _planes(d_F.reshape(H, W, C), d_F_r[b])
-
-
 @njit(cache=True, error_model="numpy")
-def _scratch(F_r, F_q):
-    """The per-pixel arrays of one batch element, in ``F_r``'s dtype: F, gradient, P, J, A, S, query."""
-    C, N = F_r.shape[1], F_r.shape[2] * F_r.shape[3]
-    dtype = F_r.dtype
-    return (np.empty((N, C), dtype), np.empty((N, 2, C), dtype), np.empty((N, 3), dtype),
-            np.empty((N, 2, 6), dtype), np.empty((N, 21), dtype), np.empty(N, dtype),
-            np.empty((F_q.shape[2], F_q.shape[3], C), dtype))
+def _arrays(N, C, dtype):
+    """The per-pixel arrays of one batch element: the constants of :func:`_constants` (gradient, G, P, J,
+    A, S) in the inputs' dtype, then those of one iteration."""
+    constants = (np.empty((2, N, C), dtype), np.empty((3, N), dtype), np.empty((3, N), dtype),
+                 np.empty((2, 6, N), dtype), np.empty((21, N), dtype), np.empty(N, dtype))
+    # u, z_safe, corner, step, weights, valid (_warp); squared, projected, S_q (_sample); w, weighted (_weigh)
+    iteration = (np.empty((2, N)), np.empty(N), np.empty(N, np.int64), np.empty((2, N), np.int64), np.empty((4, N)),
+                 np.empty(N), np.empty(N, dtype), np.empty((2, N), dtype), np.empty(N, dtype), np.empty(N, dtype),
+                 np.empty((2, N), dtype))
+    return constants, iteration
 
 
 @njit(cache=True, error_model="numpy")
@@ -396,27 +458,32 @@ def level_forward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, max_step, gamma, it
     r"""``iterations = len(iterates)`` Gauss-Newton steps of one level, from ``T_init``.
 
     Args (numpy views of contiguous tensors, one dtype):
-        F_r ``(B, C, H, W)``, S_r and D_r ``(B, 1, H, W)``, K_r ``(B, 3, 3)``: the reference.
-        F_q ``(B, C, H_q, W_q)``, S_q ``(B, 1, H_q, W_q)``, K_q ``(B, 3, 3)``: the query.
+        F_r ``(B, H, W, C)`` (a pixel's channels side by side), S_r and D_r ``(B, 1, H, W)``,
+            K_r ``(B, 3, 3)``: the reference.
+        F_q ``(B, H_q, W_q, C)``, S_q ``(B, 1, H_q, W_q)``, K_q ``(B, 3, 3)``: the query.
         T_init: ``(B, 4, 4)``; max_step (pixels), gamma: floats.
         iterates ``(K, B, 4, 4)``, Hs ``(K, B, 6, 6)``, gs ``(K, B, 6)``, metrics ``(B, 6, 6)``:
             written, the k-th iterate, the system :math:`H_k, g_k` solved to reach it, and
             the step metric of ``tcref.gauss_newton.limit_step``.
     """
     K, B = iterates.shape[0], iterates.shape[1]
-    F, gradient, P, J, A, S, query = _scratch(F_r, F_q)
-    H, g = np.empty(21), np.empty(6)
+    H, W, C, H_q, W_q = F_r.shape[1], F_r.shape[2], F_r.shape[3], F_q.shape[1], F_q.shape[2]
+    (gradient, G, P, J, A, S), (u, z_safe, corner, step, weights, valid, squared, projected, S_q_u, w,
+                                weighted) = _arrays(H * W, C, F_r.dtype)
     for b in range(B):
-        metrics[b] = _constants(F_r, S_r, D_r, K_r, b, F, gradient, P, J, A, S)
-        _query(F_q, b, query)
+        F, query, saliency = F_r[b].reshape(H * W, C), F_q[b].reshape(H_q * W_q, C), S_q[b, 0].reshape(H_q * W_q)
+        metrics[b] = _constants(F, S_r, D_r, K_r, b, gradient, G, P, J, A, S)
         for k in range(K):
             T = T_init if k == 0 else iterates[k - 1]
-            H[:], g[:] = 0.0, 0.0
-            _pixels(_pose_matrix(K_q, T, b), F, gradient, P, J, A, S, query, S_q[b, 0], gamma, H, g)
+            _warp(_pose_matrix(K_q, T, b), P, H_q, W_q, u, z_safe, corner, step, weights, valid)
+            _sample(F, gradient, query, saliency, corner, step, weights, valid, squared, projected, S_q_u)
+            _weigh(S, S_q_u, squared, projected, gamma, w, weighted)
+            # H = sum_u w_u A_u and g = sum_u J_pixel^T (w_u gradient^T r_u): three matrix-vector products
+            H_k = np.dot(A, w)
             for m in range(21):
-                Hs[k, b, UPPER[m, 0], UPPER[m, 1]] = H[m]
-                Hs[k, b, UPPER[m, 1], UPPER[m, 0]] = H[m]
-            gs[k, b] = g
+                Hs[k, b, UPPER[m, 0], UPPER[m, 1]] = H_k[m]
+                Hs[k, b, UPPER[m, 1], UPPER[m, 0]] = H_k[m]
+            gs[k, b] = np.dot(J[0], weighted[0]) + np.dot(J[1], weighted[1])
             _update(T, b, Hs[k, b].astype(np.float64), gs[k, b].astype(np.float64), metrics, max_step, iterates[k])
 
 
@@ -431,18 +498,22 @@ def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, gamma, iterates, j
             (``tcref.unrolled._update_jacobians``).
         d_iterates: ``(K, B, 4, 4)`` the loss's gradient of every iterate.
         d_T ``(B, 4, 4)``: zero-filled; written, the gradient of ``T_init``.
-        d_F_r, d_S_r, d_F_q, d_S_q: shaped as their inputs; written.
+        d_F_r, d_S_r, d_F_q, d_S_q: shaped as their inputs (``d_F_r``, ``d_F_q`` pixel-major); written.
     """
     K, B = iterates.shape[0], iterates.shape[1]
-    F, gradient, P, J, A, S, query = _scratch(F_r, F_q)
-    H, g = np.empty(21), np.empty(6)  # not read
-    d_F, d_gradient = np.empty(F.shape, F.dtype), np.empty(gradient.shape, F.dtype)
-    w_k, d_H_k = np.empty((A.shape[0], K)), np.empty((K, 21))  # every iteration's w_u and d_H
-    d_S, d_query, d_saliency = np.empty(S.shape, F.dtype), np.empty(query.shape, F.dtype), np.empty(S_q.shape[2:], F.dtype)
-    d_inputs = np.empty(58)
+    H, W, C, H_q, W_q = F_r.shape[1], F_r.shape[2], F_r.shape[3], F_q.shape[1], F_q.shape[2]
+    N, dtype = H * W, F_r.dtype
+    (gradient, G, P, J, A, S), (u, z_safe, corner, step, weights, valid, squared, projected, S_q_u, w,
+                                weighted) = _arrays(N, C, dtype)
+    r, d_gradient, d_S = np.empty((N, C), dtype), np.empty((2, N, C), dtype), np.empty(N, dtype)
+    d_S_q_u, d_robust, d_projected, d_u = np.empty(N), np.empty(N), np.empty((2, N)), np.empty((2, N))
+    J_d_g, w_k = np.empty((2, N), dtype), np.empty((K, N), dtype)  # w_k, d_H_k: every iteration's w_u and d_H
+    d_H_k, d_g, d_inputs = np.empty((K, 21), dtype), np.empty(6, dtype), np.empty(58)
     for b in range(B):
-        _constants(F_r, S_r, D_r, K_r, b, F, gradient, P, J, A, S)
-        _query(F_q, b, query)
+        F, query, saliency = F_r[b].reshape(N, C), F_q[b].reshape(H_q * W_q, C), S_q[b, 0].reshape(H_q * W_q)
+        d_F, d_query = d_F_r[b].reshape(N, C), d_F_q[b].reshape(H_q * W_q, C)
+        d_saliency = d_S_q[b, 0].reshape(H_q * W_q)
+        _constants(F, S_r, D_r, K_r, b, gradient, G, P, J, A, S)
         d_F[:], d_gradient[:], d_S[:], d_query[:], d_saliency[:] = 0.0, 0.0, 0.0, 0.0, 0.0
         for k in range(K - 1, -1, -1):
             T = T_init if k == 0 else iterates[k - 1]
@@ -457,13 +528,23 @@ def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, gamma, iterates, j
             for m in range(21):  # H is symmetric: an entry of A_u feeds (i, j) and (j, i)
                 i, j = UPPER[m, 0], UPPER[m, 1]
                 d_H_k[k, m] = d_inputs[16 + 6 * i + j] + (d_inputs[16 + 6 * j + i] if i != j else 0.0)
-            M, d_M = _pose_matrix(K_q, T, b), np.zeros((3, 4))
-            _pixels(M, F, gradient, P, J, A, S, query, S_q[b, 0], gamma, H, g, d_H_k[k], d_inputs[52:58], d_M, d_F,
-                    d_gradient, w_k[:, k], d_S, d_query, d_saliency)
+            d_g[:] = d_inputs[52:58]
+            # the forward pass of iteration k again, then its chain rule
+            M = _pose_matrix(K_q, T, b)
+            _warp(M, P, H_q, W_q, u, z_safe, corner, step, weights, valid)
+            _sample(F, gradient, query, saliency, corner, step, weights, valid, squared, projected, S_q_u, r)
+            _weigh(S, S_q_u, squared, projected, gamma, w, weighted)
+            w_k[k] = w
+            J_d_g[0], J_d_g[1] = np.dot(d_g, J[0]), np.dot(d_g, J[1])
+            _weigh_backward(S, S_q_u, squared, projected, w, gamma, np.dot(d_H_k[k], A), J_d_g, d_S, d_S_q_u,
+                            d_projected, d_robust)
+            _sample_backward(gradient, query, saliency, u, H_q, W_q, corner, step, weights, valid, r, d_projected,
+                             d_robust, d_S_q_u, d_F, d_gradient, d_query, d_saliency, d_u)
+            d_M = _warp_backward(P, u, z_safe, d_u)
             for i in range(3):  # M = K_q T[:3]
                 for j in range(4):
                     for m in range(3):
                         d_T[b, i, j] += K_q[b, m, i] * d_M[m, j]
-        _constants_backward(J, gradient, np.dot(w_k, d_H_k), d_gradient, d_F, d_S, D_r, b, d_F_r, d_S_r)
-        _planes(d_query, d_F_q[b])
-        d_S_q[b, 0] = d_saliency
+        # d A_u = sum_k w_u,k d_H_k, then the constants' chain rule
+        _constants_backward(J, gradient, np.dot(np.ascontiguousarray(d_H_k.T), w_k), d_gradient, d_S, D_r, b, d_F,
+                            d_S_r)

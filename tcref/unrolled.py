@@ -83,14 +83,20 @@ def _numpy(*tensors):
     return [x.detach().contiguous().numpy() for x in tensors]
 
 
+def _pixel_major(x):
+    """``(B, C, H, W)`` -> the numpy array ``(B, H, W, C)`` (a view of a channels-last tensor)."""
+    return x.detach().permute(0, 2, 3, 1).contiguous().numpy()
+
+
 def _forward(iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q):
     """:func:`tcref.kernels.level_forward`: the iterates ``(K, B, 4, 4)``, ``H_k`` ``(K, B, 6, 6)``,
     ``g_k`` ``(K, B, 6)`` and the step metric ``(B, 6, 6)``."""
     B, _, H, W = F_r.shape
     iterates, Hs, gs = (T.new_empty((iterations, B) + shape) for shape in ((4, 4), (6, 6), (6,)))
     metric = T.new_empty(B, 6, 6)
-    kernels.level_forward(*_numpy(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T), float(gauss_newton.MAX_STEP * max(H, W)),
-                          float(gamma), iterates.numpy(), Hs.numpy(), gs.numpy(), metric.numpy())
+    kernels.level_forward(_pixel_major(F_r), *_numpy(S_r, D_r, K_r), _pixel_major(F_q), *_numpy(S_q, K_q, T),
+                          float(gauss_newton.MAX_STEP * max(H, W)), float(gamma), iterates.numpy(), Hs.numpy(),
+                          gs.numpy(), metric.numpy())
     return iterates, Hs, gs, metric
 
 
@@ -110,9 +116,13 @@ class UnrolledLevel(torch.autograd.Function):
         D_r, K_r, K_q, T, F_r, S_r, F_q, S_q, iterates, Hs, gs, metric = ctx.saved_tensors
         jacobians = _update_jacobians(torch.cat([T[None], iterates[:-1]]), Hs, gs, metric, ctx.max_step)
         d_T = torch.zeros(T.shape, dtype=T.dtype)
-        d_images = [torch.empty(x.shape, dtype=x.dtype) for x in (F_r, S_r, F_q, S_q)]
-        kernels.level_backward(*_numpy(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T), float(ctx.gamma),
-                               *_numpy(iterates, jacobians, d_iterates), d_T.numpy(), *(x.numpy() for x in d_images))
+        # the features' gradients written pixel-major, (B, H, W, C), and returned as (B, C, H, W) views
+        d_F_r, d_F_q = (torch.empty(x.shape[0], *x.shape[2:], x.shape[1], dtype=x.dtype) for x in (F_r, F_q))
+        d_S_r, d_S_q = (torch.empty(x.shape, dtype=x.dtype) for x in (S_r, S_q))
+        kernels.level_backward(_pixel_major(F_r), *_numpy(S_r, D_r, K_r), _pixel_major(F_q), *_numpy(S_q, K_q, T),
+                               float(ctx.gamma), *_numpy(iterates, jacobians, d_iterates), d_T.numpy(),
+                               d_F_r.numpy(), d_S_r.numpy(), d_F_q.numpy(), d_S_q.numpy())
+        d_images = (d_F_r.permute(0, 3, 1, 2), d_S_r, d_F_q.permute(0, 3, 1, 2), d_S_q)
         needs = ctx.needs_input_grad
         return (None, None, None, None, None, d_T if needs[5] else None,
                 *(d if need else None for d, need in zip(d_images, needs[6:])))
