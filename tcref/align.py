@@ -78,12 +78,13 @@ nearly textureless system (early in training) would otherwise throw the pose
 kilometres away in one step. For a step of a well-posed system it never binds.
 
 **Where the code is.** This module holds the public API, the pyramids and the checks;
-the arithmetic of a level and of one iteration is in ``tcref.gauss_newton``, and
-``tcref.unrolled`` differentiates a level's unrolled iterations with an analytic backward
-pass (one ``torch.autograd.Function``), the same gradients as autograd through the plain
-iteration. On the CPU both directions run as the compiled pixel loops of ``tcref.kernels``
-(numba), which fuse an iteration's forty tensor operations into one pass over the pixels.
-``tcref.bench.straightforward_align`` is the plain reference they are tested against.
+the arithmetic of a level and of one iteration is in ``tcref.gauss_newton`` as tensor
+operations (differentiated by autograd), and ``tcref.unrolled`` runs a level's unrolled
+iterations with an analytic backward pass (one ``torch.autograd.Function``), the same
+gradients as autograd through the tensor form. On the CPU both directions run as the
+compiled loops of ``tcref.kernels`` (numba), a few passes over the pixels per iteration
+instead of forty tensor operations. ``tcref.bench.straightforward_align`` is the plain
+reference they are tested against.
 
 **Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting
 from the last estimate of the coarser one; intrinsics from

@@ -16,7 +16,8 @@ without ever forming :math:`J_u` or a per-pixel 6×6 block,
 (each one product over the :math:`2N` rows of the stacked x and y Jacobians),
 
 solves (:func:`solve`), shortens the step if it is huge (:func:`limit_step`) and returns
-:math:`T \exp(-\delta)`. On the CPU ``tcref.kernels`` runs the same arithmetic as compiled loops.
+:math:`T \exp(-\delta)`. On the CPU ``tcref.kernels`` runs the same arithmetic as compiled loops
+(with :math:`J_u^\top J_u` summed as the 21 entries of :math:`A_u`, ``tcref.unrolled``).
 Shapes: ``B`` batch, ``C`` channels, ``N = H W`` reference pixels (row-major).
 """
 
@@ -118,7 +119,8 @@ def update(T, H, g, metric, max_step):
 def prepare_level(F_r, S_r, D_r, K_r, F_q, S_q, K_q):
     """Everything an iteration needs that does not change with the pose (module docstring).
 
-    Returns a dict; the tensors that gradients flow through are listed in ``tcref.unrolled``.
+    Returns a dict of tensors, differentiable with respect to every input (autograd). The torch form
+    of the solver: ``tcref.kernels`` computes the same per-pixel constants inside its loops.
     """
     B, C, H, W = F_r.shape
     H_q, W_q = F_q.shape[-2:]

@@ -2,39 +2,48 @@ r"""A level's Gauss-Newton iterations and their backward pass as compiled CPU lo
 
 ``tcref.gauss_newton`` writes a level as tensor operations: a dozen to prepare its system
 and some forty per iteration. On a CPU, at 160×96 and below, their cost is memory traffic
-and per-operation overhead, not arithmetic. Here the same arithmetic runs as loops
-compiled by numba (``njit``), one batch element at a time, from the level's inputs
-(features, saliency, depth and intrinsics, NCHW) to its iterates:
+and per-operation overhead, not arithmetic. Here the same arithmetic (``tcref.unrolled``'s
+module docstring has the equations, forward and backward) runs as loops compiled by numba
+(``njit``), one batch element at a time, from the level's inputs to its iterates:
 
-- :func:`_constants`: what does not change with the pose, per reference pixel: the point
-  :math:`p_u`, the features, their gradient :math:`\nabla F_r(u)` (central differences,
-  one-sided at the border, as ``torch.gradient``), the pixel Jacobian :math:`J_{\text{pixel}}`
-  ``(2, 6)`` (``tcref.warp.J_warp``), and the 21 entries of the symmetric
-  :math:`A_u = J_{\text{pixel}}^\top G_u J_{\text{pixel}}`, :math:`G_u = \nabla F_r^\top \nabla F_r`,
-  so that :math:`J_u^\top J_u = A_u` costs 21 numbers whatever the channel count.
-- :func:`_pixels`: one iteration's pass over the reference pixels at the pose ``T``: the
-  warp, the bilinear sample of the query's features and saliency (as ``F.grid_sample``
-  with ``align_corners=True`` and zero padding), the residual, the Huber weight and
-  :math:`w_u = S_r(u) S_q(u') w_\gamma(r_u)`, accumulated into
-
-  .. math::
-      H = \sum_u w_u A_u, \qquad
-      g = \sum_u w_u J_{\text{pixel}}(p_u)^\top \nabla F_r(u)^\top r_u .
-
-  Given the gradients of :math:`H` and :math:`g`, the same pass also runs the pixel's part
-  of the chain rule (``tcref.unrolled``'s module docstring has the equations).
+- :func:`_constants`: what does not change with the pose, per reference pixel: the image
+  gradient (central differences, one-sided at the border, as ``torch.gradient``), the point
+  :math:`p_u`, the pixel Jacobian :math:`J_u` ``(2, 6)`` (``tcref.warp.J_warp``) and the 21
+  entries of the symmetric :math:`A_u = J_u^\top G_u J_u`, :math:`G_u = \nabla F_r^\top \nabla F_r`.
+- One iteration, as phases over all pixels: :func:`_warp` (the warp and the bilinear
+  footprint, :func:`_footprint`, as ``F.grid_sample`` with ``align_corners=True`` and zero
+  padding), :func:`_sample` (the residual and its projection on the gradient), :func:`_weigh`
+  (the Huber weight and :math:`w_u`), then :math:`H = \sum_u w_u A_u` and
+  :math:`g = \sum_u w_u J_u^\top p_u` as three matrix-vector products (BLAS).
 - :func:`level_forward`: every iteration of a level, each followed by the damped solve,
   the step limit and :math:`T \exp(-\delta)` (``tcref.gauss_newton.update``) on 6×6 and 4×4
-  arrays. :func:`level_backward`: the iterations in reverse, recomputing each pixel from
-  the recorded pose instead of storing it, then the gradients of the constants (of
-  :math:`A_u` and :math:`\nabla F_r`) back into the features and saliency.
+  arrays. :func:`level_backward`: the iterations in reverse, each recomputed from its
+  recorded pose and then differentiated (:func:`_weigh_backward`, :func:`_sample_backward`,
+  :func:`_warp_backward`), then the gradients of the constants (:func:`_constants_backward`).
 
+**Why phases.** A pixel's warp, footprint, samples and weight are a chain of dependent
+operations (a division, a floor, indexed loads, a square root): one loop doing all of them
+per pixel waits on that chain, and its branches and many stores keep the compiler from
+vectorising it. Split into loops that each do one thing over all pixels, without branches
+and over planar ``(·, N)`` arrays, the warp and the weights vectorise across pixels and the
+samples across channels. Measured on one core (160×96, 16 channels, ``python -m tcref
+bench``): a 16/12/8/4-iteration registration went from 67 ms (one fused loop per pixel) to
+13 ms.
+
+**Layouts.** Features are pixel-major, ``(B, H, W, C)`` (a pixel's channels side by side:
+what the samples read), the per-pixel constants planar, ``(·, N)``, ``N = H W`` row-major.
 Pixels that are not valid (no depth, behind the query camera, outside the query) have
-:math:`w_u = 0`: they add nothing to :math:`H, g` and receive no gradient, so both passes
-skip them. The per-pixel constants are stored in the inputs' dtype (as the torch form
-computes them); the arithmetic is float64, :math:`H` and :math:`g` are rounded to the dtype,
-and so is each pose, so that the recorded iterates are the ones the next iteration used.
-The 6×6 solve is Gaussian elimination with partial pivoting, LAPACK's ``getrf`` algorithm.
+:math:`w_u = 0`: they add nothing to :math:`H, g` and receive no gradient.
+
+**Precision.** The loops over channels and the matrix-vector products run in the inputs'
+dtype, as the torch form does; the geometry (warp, footprint, Jacobians) is computed in
+float64 and stored in the dtype; :math:`H` and :math:`g` are rounded to the dtype, and so
+is each pose, so that the recorded iterates are the ones the next iteration used. The
+loops may reorder sums (``FAST``): results move by rounding, not more (float32 iterates
+within 6e-7 of the torch form in ``tests/test_align.py``), but their last digits depend on
+the CPU's vector width (CI runs the notebooks a second time with the loops built for a generic
+x86-64 CPU, ``NUMBA_CPU_NAME=generic``, to show that no stored output does). The 6×6 solve
+is Gaussian elimination with partial pivoting, LAPACK's ``getrf`` algorithm.
 
 Equal to the torch form (``tcref.gauss_newton``) and to the straightforward solver of
 ``tcref.bench`` to rounding (``tests/test_align.py``: every iterate, the gradients,

@@ -125,8 +125,11 @@ def align_triplet(net, batch, loss="full", iterations=ITERATIONS, outputs=None):
     frames = triplet_frames(loss)
     B = batch["r0"]["rgb"].shape[0]
     features, saliency = net(triplet_images(batch, loss)) if outputs is None else outputs  # one BatchNorm batch
-    F = {f: [x[i * B:(i + 1) * B] for x in features] for i, f in enumerate(frames)}
-    S = {f: [x[i * B:(i + 1) * B] for x in saliency] for i, f in enumerate(frames)}
+    # One split per level, not a slice per frame: the backward of a split writes the frames' gradients into one
+    # tensor, where each slice's would fill a whole zero tensor of its own (measured: 66 -> 40 ms per level-0 batch of 12).
+    features, saliency = ([x.split(B) for x in xs] for xs in (features, saliency))
+    F = {f: [x[i] for x in features] for i, f in enumerate(frames)}
+    S = {f: [x[i] for x in saliency] for i, f in enumerate(frames)}
 
     def align(refs, queries):  # -> iterates of T_query_ref for each (ref, query), one batched call
         def stack(frames, x):  # the frames' levels side by side in the batch

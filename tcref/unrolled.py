@@ -1,45 +1,56 @@
 r"""The unrolled Gauss-Newton iterations of one level, as one ``torch.autograd.Function``.
 
 Training back-propagates through every iteration of every alignment (``tcref.losses``).
-Recorded by autograd, one iteration of ``tcref.gauss_newton.step`` is some forty tensor
-operations, and their backward pass as many again, each a pass over memory or a few
-microseconds of overhead on 6×6 tensors. On the CPU, :class:`UnrolledLevel` runs a level's
-iterations forward without a graph and differentiates them by hand, in reverse, with the
-chain rule below, both as the compiled loops of ``tcref.kernels``; the ``6 × 6`` part of an
-iteration, :math:`T_{k+1} = T_k \exp(-\mathrm{limit}(\mathrm{solve}(H_k, g_k)))`, is
-differentiated by autograd, for all iterations at once, recomputed from the recorded
-:math:`T_k, H_k, g_k` (:func:`_update_jacobians`). On other devices autograd differentiates
-``tcref.gauss_newton.step`` itself.
+Recorded by autograd, one level is a dozen tensor operations to prepare its system
+(``tcref.gauss_newton.prepare_level``) and some forty per iteration, and their backward
+pass as many again, each a pass over memory or a few microseconds of overhead on 6×6
+tensors. On the CPU, :class:`UnrolledLevel` runs a level from its inputs (features,
+saliency, depth, intrinsics) through all its iterations without a graph, and
+differentiates them by hand, in reverse, with the chain rule below, both as the compiled
+loops of ``tcref.kernels``; the ``6 × 6`` part of an iteration,
+:math:`T_{k+1} = T_k \exp(-\mathrm{limit}(\mathrm{solve}(H_k, g_k)))`, is differentiated by
+autograd, for all iterations at once, recomputed from the recorded :math:`T_k, H_k, g_k`
+(:func:`_update_jacobians`). On other devices, and where the depth or the intrinsics
+need a gradient, autograd differentiates ``tcref.gauss_newton`` itself.
 
-**Backward of iteration k** (shapes ``(B, ·, N)``, per pixel :math:`u`; a bar is the
-gradient of the loss, :math:`\bar x = \partial L / \partial x`; :math:`J` is
-:math:`S_r J_{\text{pixel}}` and :math:`P = G J_{\text{pixel}}`, the factors of
-``tcref.gauss_newton``, so that :math:`H = \sum_u J_u^\top w_u P_u` and
-:math:`g = \sum_u J_u^\top p_u`). From :math:`\bar H_k` and :math:`\bar g_k`:
+**The forward pass** (``tcref.kernels``), per pixel :math:`u` with depth: the constants
+:math:`\nabla F_r(u)` ``(C, 2)``, :math:`J_u = J_{\text{pixel}}(p_u)` ``(2, 6)``, and
+:math:`A_u = J_u^\top G_u J_u` with :math:`G_u = \nabla F_r(u)^\top \nabla F_r(u)` (so that
+:math:`(\nabla F_r J_u)^\top (\nabla F_r J_u) = A_u`, 21 numbers whatever ``C``); every
+iteration, the residual :math:`r_u = F_q(u') - F_r(u)`, its projection
+:math:`p_u = \nabla F_r(u)^\top r_u` ``(2,)``, the weight :math:`w_u = S_r(u)\, S_q(u')\,
+w_\gamma(r_u)` (0 unless valid), and
 
 .. math::
-    \bar w_u &= \langle J_u \bar H_k, P_u \rangle + \bar r_w{}_u^\top r_u, \qquad
-    \bar p_u = J_u\, \bar g_k, \qquad
-    \bar r_w{}_u = \nabla F_r(u)\, \bar p_u, \\
-    \bar r_u &= w_u\, \bar r_w{}_u + \bar w_u\, S_q(u')\, [u\ \text{valid}]\,
-               \frac{\partial w_\gamma}{\partial r_u}, \qquad
-    \overline{S_q(u')} = \bar w_u\, w_\gamma(r_u)\, [u\ \text{valid}],
+    H_k = \sum_u w_u A_u, \qquad g_k = \sum_u w_u J_u^\top p_u .
 
-with :math:`r_w = w\, r` (``weighted``), :math:`p` (``projected``) and
-:math:`\partial w_\gamma / \partial r = f\, r^\top` for the weight :math:`w_\gamma = \min(1, \gamma/s)` of
-``tcref.robust``, :math:`s = \lVert r \rVert`, with :math:`f = -\gamma / s^3` for :math:`s \ge \gamma` and
+**Backward of iteration k** (a bar is the gradient of the loss, :math:`\bar x = \partial L /
+\partial x`). From :math:`\bar H_k` (symmetrised) and :math:`\bar g_k`:
+
+.. math::
+    \bar w_u &= \langle \bar H_k, A_u \rangle + (J_u \bar g_k)^\top p_u, \qquad
+    \bar p_u = w_u\, J_u \bar g_k, \qquad
+    \bar r_u = \nabla F_r(u)\, \bar p_u + \bar w_u\, S_r(u)\, S_q(u')\, f_u\, r_u, \\
+    \overline{S_r(u)} &\mathrel{+}= \bar w_u\, S_q(u')\, w_\gamma(r_u), \qquad
+    \overline{S_q(u')} = \bar w_u\, S_r(u)\, w_\gamma(r_u), \qquad
+    \overline{\nabla F_r(u)} \mathrel{+}= r_u \bar p_u^\top, \qquad
+    \bar A_u \mathrel{+}= w_u \bar H_k,
+
+with :math:`\partial w_\gamma / \partial r = f\, r^\top` for the weight :math:`w_\gamma = \min(1, \gamma/s)` of
+``tcref.robust``, :math:`s = \lVert r \rVert`, :math:`f = -\gamma / s^3` for :math:`s \ge \gamma` and
 0 below (the linear branch's derivative at :math:`s = \gamma`, as autograd takes it through the
-clamp). The sampled
-values' gradient :math:`(\bar r, \overline{S_q})` goes through the bilinear sampling
-(the adjoint of ``F.grid_sample``) into the query's four neighbours and into the sample
-point, then through the projection and :math:`T_k` into :math:`\bar T_k`,
-which is added to the iterate's own gradient and carried to iteration k − 1. The
-constants' gradients are sums over the iterations, :math:`\bar P = \sum_k w_k J \bar H_k`, and
-:math:`\bar J = \sum_k \bar H_k (w_k P)^\top + \bar g_k p_k^\top`, one product per iteration.
+clamp). The sampled values' gradient :math:`(\bar r, \overline{S_q})` goes through the bilinear
+sampling (the adjoint of ``F.grid_sample``) into the query's four neighbours and into the
+sample point :math:`u'`, then through the projection and :math:`T_k` into :math:`\bar T_k`,
+which is added to the iterate's own gradient and carried to iteration k − 1; :math:`\bar F_r(u)`
+receives :math:`-\bar r_u`. After the last (first) iteration, :math:`\bar A_u = \sum_k w_{u,k}
+\bar H_k` gives :math:`\bar G_u = J_u \bar A_u J_u^\top`, hence :math:`\overline{\nabla F_r(u)}
+\mathrel{+}= 2 \nabla F_r(u) \bar G_u`, and the adjoint of the central differences carries
+:math:`\overline{\nabla F_r}` into :math:`\bar F_r`.
 
-Same numbers as autograd through the plain iteration, to rounding
-(``tests/test_align.py``: every iterate and the gradients against ``tcref.bench``'s
-straightforward solver, and ``gradcheck`` in float64).
+Same numbers as autograd through the torch form, to rounding (``tests/test_align.py``:
+every iterate and the gradients against it and against ``tcref.bench``'s straightforward
+solver, and ``gradcheck`` in float64).
 """
 
 import torch
