@@ -159,7 +159,7 @@ def step(system, T, gamma):
     """One Gauss-Newton iteration at the pose ``T`` ``(B, 4, 4)``: ``T exp(-delta)`` ``(B, 4, 4)``.
 
     The torch form of the iteration (differentiated by autograd); ``tcref.kernels`` runs the
-    same arithmetic as a compiled loop over the pixels on the CPU.
+    same arithmetic as compiled loops over the pixels on the CPU.
     """
     B, C, N = system["F_r"].shape
     M = system["K_grid"] @ T[:, :3]  # (B, 3, 4)

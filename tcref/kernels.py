@@ -8,13 +8,13 @@ module docstring has the equations, forward and backward) runs as loops compiled
 
 - :func:`_constants`: what does not change with the pose, per reference pixel: the image
   gradient (central differences, one-sided at the border, as ``torch.gradient``), the point
-  :math:`p_u`, the pixel Jacobian :math:`J_u` ``(2, 6)`` (``tcref.warp.J_warp``) and the 21
+  :math:`P_u`, the pixel Jacobian :math:`J_u` ``(2, 6)`` (``tcref.warp.J_warp``) and the 21
   entries of the symmetric :math:`A_u = J_u^\top G_u J_u`, :math:`G_u = \nabla F_r^\top \nabla F_r`.
 - One iteration, as phases over all pixels: :func:`_warp` (the warp and the bilinear
   footprint, :func:`_footprint`, as ``F.grid_sample`` with ``align_corners=True`` and zero
   padding), :func:`_sample` (the residual and its projection on the gradient), :func:`_weigh`
   (the Huber weight and :math:`w_u`), then :math:`H = \sum_u w_u A_u` and
-  :math:`g = \sum_u w_u J_u^\top p_u` as three matrix-vector products (BLAS).
+  :math:`g = \sum_u w_u J_u^\top p_u` as three matrix-vector products (:func:`_matvec`).
 - :func:`level_forward`: every iteration of a level, each followed by the damped solve,
   the step limit and :math:`T \exp(-\delta)` (``tcref.gauss_newton.update``) on 6×6 and 4×4
   arrays. :func:`level_backward`: the iterations in reverse, each recomputed from its
@@ -26,18 +26,18 @@ operations (a division, a floor, indexed loads, a square root): one loop doing a
 per pixel waits on that chain, and its branches and many stores keep the compiler from
 vectorising it. Split into loops that each do one thing over all pixels, without branches
 and over planar ``(·, N)`` arrays, the warp and the weights vectorise across pixels and the
-samples across channels. Measured on one core (160×96, 16 channels, ``python -m tcref
-bench``): a 16/12/8/4-iteration registration went from 67 ms (one fused loop per pixel) to
-13 ms.
+samples across channels. Measured on one core, in one run (160×96, 16 channels, a 16/12/8/4-
+iteration registration as ``python -m tcref bench`` times it): 67 ms with one fused loop per
+pixel, 13 ms with the phases.
 
 **Layouts.** Features are pixel-major, ``(B, H, W, C)`` (a pixel's channels side by side:
 what the samples read), the per-pixel constants planar, ``(·, N)``, ``N = H W`` row-major.
 Pixels that are not valid (no depth, behind the query camera, outside the query) have
 :math:`w_u = 0`: they add nothing to :math:`H, g` and receive no gradient.
 
-**Precision.** The loops over channels and the matrix-vector products run in the inputs'
-dtype, as the torch form does; the geometry (warp, footprint, Jacobians) is computed in
-float64 and stored in the dtype; :math:`H` and :math:`g` are rounded to the dtype, and so
+**Precision.** The loops over channels (but the Gram matrix :math:`G_u`, summed in float64)
+and the matrix-vector products run in the inputs' dtype, as the torch form does; the geometry
+(warp, footprint, Jacobians) is computed in float64 and stored in the dtype; :math:`H` and :math:`g` are rounded to the dtype, and so
 is each pose, so that the recorded iterates are the ones the next iteration used. The
 loops may reorder sums (``FAST``): results move by rounding, not more (float32 iterates
 within 6e-7 of the torch form in ``tests/test_align.py``), but their last digits depend on
@@ -48,8 +48,8 @@ is Gaussian elimination with partial pivoting, LAPACK's ``getrf`` algorithm.
 Equal to the torch form (``tcref.gauss_newton``) and to the straightforward solver of
 ``tcref.bench`` to rounding (``tests/test_align.py``: every iterate, the gradients,
 ``gradcheck`` in float64, degenerate inputs). ``tcref.unrolled`` calls them for CPU
-tensors; other devices run the torch form. The first call in a process compiles (~30 s per
-dtype; cached in ``tcref/__pycache__`` for the next processes).
+tensors; other devices run the torch form. The first call in a process compiles (measured: 25 s for
+float32, 17 s for float64; cached in ``tcref/__pycache__`` for the next processes, ~1 s to load).
 """
 
 import math
@@ -87,6 +87,28 @@ def _add_scaled(out, a, scale):
     scale = out.dtype.type(scale)
     for i in range(out.shape[0]):
         out[i] += a[i] * scale
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _matvec(A, x):
+    """``A @ x`` ``(M,)`` for ``A`` ``(M, N)``, ``x`` ``(N,)``, summed in ``A``'s dtype. A loop, not BLAS's
+    ``gemv``: it runs on the calling thread only, and sums in the same order on every CPU of one vector width."""
+    out = np.empty(A.shape[0], A.dtype)
+    for m in range(A.shape[0]):
+        total = A.dtype.type(0)
+        for n in range(A.shape[1]):
+            total += A[m, n] * x[n]
+        out[m] = total
+    return out
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
+def _vecmat(x, A):
+    """``x @ A`` ``(N,)`` for ``x`` ``(M,)``, ``A`` ``(M, N)``: the rows of ``A``, scaled and added."""
+    out = np.zeros(A.shape[1], A.dtype)
+    for m in range(A.shape[0]):
+        _add_scaled(out, A[m], x[m])
+    return out
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
@@ -153,9 +175,9 @@ def _constants(F, S_r, D_r, K_r, b, gradient, G, P, J, A, S):
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
 def _constants_backward(J, gradient, d_A, d_gradient, d_S, D_r, b, d_F, d_S_r):
-    r"""The gradients of :func:`_constants`' outputs ``d_A`` ``(21, N)``, ``d_gradient`` (overwritten)
-    and ``d_S``, into ``d_F`` ``(N, C)`` (accumulated: it holds the residuals' part) and
-    ``d_S_r[b]`` ``(1, H, W)`` (written).
+    r"""The gradients of :func:`_constants`' outputs ``d_A`` ``(21, N)``, ``d_gradient`` ``(2, N, C)``
+    and ``d_S``, into ``d_F`` ``(N, C)`` and ``d_S_r[b]`` ``(1, H, W)`` (written). ``d_gradient`` and
+    ``d_F`` hold the residuals' part already (the iterations'); this adds the constants' part to them.
 
     :math:`A = J^\top G J` with :math:`G = [g_x^\top g_x,\ g_x^\top g_y;\ g_x^\top g_y,\ g_y^\top g_y]`
     gives :math:`\bar g_x \mathrel{+}= 2 \bar G_{xx} g_x + \bar G_{xy} g_y` (and y alike); then the
@@ -308,7 +330,7 @@ def _sample_backward(gradient, query, saliency, u, H_q, W_q, corner, step, weigh
     written, so that each vectorises.
     """
     N, C = d_F.shape[0], d_F.shape[1]
-    d_r = np.empty(C, d_F.dtype)
+    d_r, real = np.empty(C, d_F.dtype), d_F.dtype.type
     for n in range(N):
         d_u[0, n], d_u[1, n] = 0.0, 0.0
         if valid[n] == 0.0:
@@ -316,7 +338,6 @@ def _sample_backward(gradient, query, saliency, u, H_q, W_q, corner, step, weigh
         i00 = corner[n]
         i01, i10 = i00 + step[0, n], i00 + step[1, n]
         i11 = i10 + step[0, n]
-        real = d_F.dtype.type
         d_p_x, d_p_y, d_rho = real(d_projected[0, n]), real(d_projected[1, n]), real(d_robust[n])
         v00, v01, v10, v11 = real(weights[0, n]), real(weights[1, n]), real(weights[2, n]), real(weights[3, n])
         # the weights' derivatives with respect to u'_x (x..) and u'_y (y..)
@@ -372,7 +393,7 @@ def _warp_backward(P, u, z_safe, d_u):
 
 @njit(cache=True, error_model="numpy")
 def _pose_matrix(K_q, T, b):
-    """``K_q[b] @ T[b, :3]`` ``(3, 4)`` in float64."""
+    """``K_q[b] @ T[b, :3]`` ``(3, 4)``, a float64 array (products in the inputs' dtype, summed in float64)."""
     M = np.zeros((3, 4))
     for i in range(3):
         for j in range(4):
@@ -488,11 +509,11 @@ def level_forward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, max_step, gamma, it
             _sample(F, gradient, query, saliency, corner, step, weights, valid, squared, projected, S_q_u)
             _weigh(S, S_q_u, squared, projected, gamma, w, weighted)
             # H = sum_u w_u A_u and g = sum_u J_pixel^T (w_u gradient^T r_u): three matrix-vector products
-            H_k = np.dot(A, w)
+            H_k = _matvec(A, w)
             for m in range(21):
                 Hs[k, b, UPPER[m, 0], UPPER[m, 1]] = H_k[m]
                 Hs[k, b, UPPER[m, 1], UPPER[m, 0]] = H_k[m]
-            gs[k, b] = np.dot(J[0], weighted[0]) + np.dot(J[1], weighted[1])
+            gs[k, b] = _matvec(J[0], weighted[0]) + _matvec(J[1], weighted[1])
             _update(T, b, Hs[k, b].astype(np.float64), gs[k, b].astype(np.float64), metrics, max_step, iterates[k])
 
 
@@ -517,7 +538,7 @@ def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, gamma, iterates, j
     r, d_gradient, d_S = np.empty((N, C), dtype), np.empty((2, N, C), dtype), np.empty(N, dtype)
     d_S_q_u, d_robust, d_projected, d_u = np.empty(N), np.empty(N), np.empty((2, N)), np.empty((2, N))
     J_d_g, w_k = np.empty((2, N), dtype), np.empty((K, N), dtype)  # w_k, d_H_k: every iteration's w_u and d_H
-    d_H_k, d_g, d_inputs = np.empty((K, 21), dtype), np.empty(6, dtype), np.empty(58)
+    d_H_k, d_g, d_inputs, d_A = np.empty((K, 21), dtype), np.empty(6, dtype), np.empty(58), np.empty((21, N), dtype)
     for b in range(B):
         F, query, saliency = F_r[b].reshape(N, C), F_q[b].reshape(H_q * W_q, C), S_q[b, 0].reshape(H_q * W_q)
         d_F, d_query = d_F_r[b].reshape(N, C), d_F_q[b].reshape(H_q * W_q, C)
@@ -544,8 +565,8 @@ def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, gamma, iterates, j
             _sample(F, gradient, query, saliency, corner, step, weights, valid, squared, projected, S_q_u, r)
             _weigh(S, S_q_u, squared, projected, gamma, w, weighted)
             w_k[k] = w
-            J_d_g[0], J_d_g[1] = np.dot(d_g, J[0]), np.dot(d_g, J[1])
-            _weigh_backward(S, S_q_u, squared, projected, w, gamma, np.dot(d_H_k[k], A), J_d_g, d_S, d_S_q_u,
+            J_d_g[0], J_d_g[1] = _vecmat(d_g, J[0]), _vecmat(d_g, J[1])
+            _weigh_backward(S, S_q_u, squared, projected, w, gamma, _vecmat(d_H_k[k], A), J_d_g, d_S, d_S_q_u,
                             d_projected, d_robust)
             _sample_backward(gradient, query, saliency, u, H_q, W_q, corner, step, weights, valid, r, d_projected,
                              d_robust, d_S_q_u, d_F, d_gradient, d_query, d_saliency, d_u)
@@ -555,5 +576,7 @@ def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, gamma, iterates, j
                     for m in range(3):
                         d_T[b, i, j] += K_q[b, m, i] * d_M[m, j]
         # d A_u = sum_k w_u,k d_H_k, then the constants' chain rule
-        _constants_backward(J, gradient, np.dot(np.ascontiguousarray(d_H_k.T), w_k), d_gradient, d_S, D_r, b, d_F,
-                            d_S_r)
+        d_H_T = np.ascontiguousarray(d_H_k.T)  # (21, K)
+        for m in range(21):
+            d_A[m] = _vecmat(d_H_T[m], w_k)
+        _constants_backward(J, gradient, d_A, d_gradient, d_S, D_r, b, d_F, d_S_r)

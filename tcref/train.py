@@ -125,8 +125,9 @@ def align_triplet(net, batch, loss="full", iterations=ITERATIONS, outputs=None):
     frames = triplet_frames(loss)
     B = batch["r0"]["rgb"].shape[0]
     features, saliency = net(triplet_images(batch, loss)) if outputs is None else outputs  # one BatchNorm batch
-    # One split per level, not a slice per frame: the backward of a split writes the frames' gradients into one
-    # tensor, where each slice's would fill a whole zero tensor of its own (measured: 66 -> 40 ms per level-0 batch of 12).
+    # One split per level, not a slice per frame: the backward of a split writes the frames' gradients into
+    # one tensor, where each slice's would fill a whole zero tensor of its own (measured: 66 -> 40 ms for the
+    # gather's forward and backward at level 0, 12 images).
     features, saliency = ([x.split(B) for x in xs] for xs in (features, saliency))
     F = {f: [x[i] for x in features] for i, f in enumerate(frames)}
     S = {f: [x[i] for x in saliency] for i, f in enumerate(frames)}

@@ -14,7 +14,7 @@ autograd, for all iterations at once, recomputed from the recorded :math:`T_k, H
 need a gradient, autograd differentiates ``tcref.gauss_newton`` itself.
 
 **The forward pass** (``tcref.kernels``), per pixel :math:`u` with depth: the constants
-:math:`\nabla F_r(u)` ``(C, 2)``, :math:`J_u = J_{\text{pixel}}(p_u)` ``(2, 6)``, and
+:math:`\nabla F_r(u)` ``(C, 2)``, :math:`J_u = J_{\text{pixel}}(P_u)` ``(2, 6)`` (:math:`P_u` the point), and
 :math:`A_u = J_u^\top G_u J_u` with :math:`G_u = \nabla F_r(u)^\top \nabla F_r(u)` (so that
 :math:`(\nabla F_r J_u)^\top (\nabla F_r J_u) = A_u`, 21 numbers whatever ``C``); every
 iteration, the residual :math:`r_u = F_q(u') - F_r(u)`, its projection
@@ -101,14 +101,13 @@ def _pixel_major(x):
 
 def _forward(iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q):
     """:func:`tcref.kernels.level_forward`: the iterates ``(K, B, 4, 4)``, ``H_k`` ``(K, B, 6, 6)``,
-    ``g_k`` ``(K, B, 6)`` and the step metric ``(B, 6, 6)``."""
+    ``g_k`` ``(K, B, 6)``, the step metric ``(B, 6, 6)`` and the step limit (pixels)."""
     B, _, H, W = F_r.shape
     iterates, Hs, gs = (T.new_empty((iterations, B) + shape) for shape in ((4, 4), (6, 6), (6,)))
-    metric = T.new_empty(B, 6, 6)
+    metric, max_step = T.new_empty(B, 6, 6), gauss_newton.MAX_STEP * max(H, W)
     kernels.level_forward(_pixel_major(F_r), *_numpy(S_r, D_r, K_r), _pixel_major(F_q), *_numpy(S_q, K_q, T),
-                          float(gauss_newton.MAX_STEP * max(H, W)), float(gamma), iterates.numpy(), Hs.numpy(),
-                          gs.numpy(), metric.numpy())
-    return iterates, Hs, gs, metric
+                          float(max_step), float(gamma), iterates.numpy(), Hs.numpy(), gs.numpy(), metric.numpy())
+    return iterates, Hs, gs, metric, max_step
 
 
 class UnrolledLevel(torch.autograd.Function):
@@ -116,8 +115,8 @@ class UnrolledLevel(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q):
-        iterates, Hs, gs, metric = _forward(iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q)
-        ctx.gamma, ctx.max_step = gamma, gauss_newton.MAX_STEP * max(F_r.shape[-2:])
+        iterates, Hs, gs, metric, ctx.max_step = _forward(iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q)
+        ctx.gamma = gamma
         ctx.save_for_backward(D_r, K_r, K_q, T, F_r, S_r, F_q, S_q, iterates, Hs, gs, metric)
         return iterates
 

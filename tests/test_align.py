@@ -318,7 +318,8 @@ def test_compiled_loops_follow_the_torch_iteration(monkeypatch, dtype, atol, rto
     """tcref.kernels (the CPU path) against autograd through tcref.gauss_newton.step (the path of
     other devices): every iterate and the gradients of every feature and saliency map, over the pyramid.
     float32: measured 6e-7 on the iterates and 1.0e-3 relative on the saliency of level 0 (the loops
-    accumulate in float64, the torch form in float32); 1e-12 and 3e-12 in float64."""
+    compute the geometry in float64 and sum in another order, the torch form all in float32);
+    1e-12 and 3e-12 in float64."""
     scene = analytic_scene(batch=2, channels=3, T_q_r=offsets(2, 0.2, 2.0, seed=45), dtype=dtype, seed=46)
     F_r, F_q = align.image_pyramid(scene["F_r"]), align.image_pyramid(scene["F_q"])
     S_r, S_q = with_saliency(F_r, F_q, seed=47)
