@@ -37,9 +37,9 @@ Pixels that are not valid (no depth, behind the query camera, outside the query)
 
 **Precision.** The loops over channels (but the Gram matrix :math:`G_u`, summed in float64)
 and the matrix-vector products run in the inputs' dtype, as the torch form does; the geometry
-(warp, footprint, Jacobians) is computed in float64 and stored in the dtype; :math:`H` and :math:`g` are rounded to the dtype, and so
-is each pose, so that the recorded iterates are the ones the next iteration used. The
-loops may reorder sums (``FAST``): results move by rounding, not more (float32 iterates
+(warp, footprint, Jacobians) is computed in float64 and stored in the dtype; :math:`H` and
+:math:`g` are rounded to the dtype, and so is each pose, so that the recorded iterates are
+the ones the next iteration used. The loops may reorder sums (``FAST``): results move by rounding, not more (float32 iterates
 within 6e-7 of the torch form in ``tests/test_align.py``), but their last digits depend on
 the CPU's vector width (CI runs the notebooks a second time with the loops built for a generic
 x86-64 CPU, ``NUMBA_CPU_NAME=generic``, to show that no stored output does). The 6×6 solve
@@ -293,12 +293,18 @@ def _sample(F, gradient, query, saliency, corner, step, weights, valid, squared,
 
 
 @njit(cache=True, error_model="numpy", fastmath=FAST)
+def _huber_weight(squared, gamma):
+    r"""The Huber weight :math:`w_\gamma = \gamma / \max(\lVert r \rVert, \gamma)` of ``tcref.robust``, from
+    :math:`\lVert r \rVert^2`."""
+    return gamma / math.sqrt(max(squared, gamma * gamma))
+
+
+@njit(cache=True, error_model="numpy", fastmath=FAST)
 def _weigh(S, S_q, squared, projected, gamma, w, weighted):
     r""":math:`w_u = S_r(u)\, S_q(u')\, w_\gamma(r_u)` ``(N,)`` (0 for an invalid pixel, whose ``S_q`` is 0)
-    and ``weighted`` ``(2, N)`` :math:`w_u \nabla F_r^\top r_u`, the Huber weight
-    :math:`w_\gamma = \gamma / \max(\lVert r \rVert, \gamma)` of ``tcref.robust``."""
+    and ``weighted`` ``(2, N)`` :math:`w_u \nabla F_r^\top r_u` (:func:`_huber_weight`)."""
     for n in range(S.shape[0]):
-        w[n] = S[n] * S_q[n] * (gamma / math.sqrt(max(squared[n], gamma * gamma)))
+        w[n] = S[n] * S_q[n] * _huber_weight(squared[n], gamma)
         weighted[0, n], weighted[1, n] = w[n] * projected[0, n], w[n] * projected[1, n]
 
 
@@ -311,7 +317,7 @@ def _weigh_backward(S, S_q, squared, projected, w, gamma, d_w, J_d_g, d_S, d_S_q
     """
     for n in range(S.shape[0]):
         d_weight = d_w[n] + J_d_g[0, n] * projected[0, n] + J_d_g[1, n] * projected[1, n]  # the gradient of w_u
-        robust = gamma / math.sqrt(max(squared[n], gamma * gamma))
+        robust = _huber_weight(squared[n], gamma)
         f = -gamma / (squared[n] * math.sqrt(squared[n])) if squared[n] >= gamma * gamma else 0.0
         d_projected[0, n], d_projected[1, n] = w[n] * J_d_g[0, n], w[n] * J_d_g[1, n]
         d_S[n] += d_weight * S_q[n] * robust

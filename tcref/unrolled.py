@@ -87,6 +87,7 @@ def iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma):
     images = (F_r, S_r, F_q, S_q)
     if torch.is_grad_enabled() and any(x.requires_grad for x in (T, *images)):
         return list(UnrolledLevel.apply(iterations, gamma, D_r, K_r, K_q, T, *images).unbind(0))
+    images = (_pixel_major(F_r), S_r, _pixel_major(F_q), S_q)
     return list(_forward(iterations, gamma, D_r, K_r, K_q, T, *images)[0].unbind(0))
 
 
@@ -95,17 +96,18 @@ def _numpy(*tensors):
 
 
 def _pixel_major(x):
-    """``(B, C, H, W)`` -> the numpy array ``(B, H, W, C)`` (a view of a channels-last tensor)."""
-    return x.detach().permute(0, 2, 3, 1).contiguous().numpy()
+    """``(B, C, H, W)`` -> ``(B, H, W, C)``, contiguous (a view of a channels-last tensor, else a copy)."""
+    return x.detach().permute(0, 2, 3, 1).contiguous()
 
 
 def _forward(iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q):
-    """:func:`tcref.kernels.level_forward`: the iterates ``(K, B, 4, 4)``, ``H_k`` ``(K, B, 6, 6)``,
-    ``g_k`` ``(K, B, 6)``, the step metric ``(B, 6, 6)`` and the step limit (pixels)."""
-    B, _, H, W = F_r.shape
+    """:func:`tcref.kernels.level_forward` on pixel-major features ``F_r``, ``F_q`` ``(B, H, W, C)``
+    (:func:`_pixel_major`): the iterates ``(K, B, 4, 4)``, ``H_k`` ``(K, B, 6, 6)``, ``g_k`` ``(K, B, 6)``,
+    the step metric ``(B, 6, 6)`` and the step limit (pixels)."""
+    B, H, W, _ = F_r.shape
     iterates, Hs, gs = (T.new_empty((iterations, B) + shape) for shape in ((4, 4), (6, 6), (6,)))
     metric, max_step = T.new_empty(B, 6, 6), gauss_newton.MAX_STEP * max(H, W)
-    kernels.level_forward(_pixel_major(F_r), *_numpy(S_r, D_r, K_r), _pixel_major(F_q), *_numpy(S_q, K_q, T),
+    kernels.level_forward(*_numpy(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T),
                           float(max_step), float(gamma), iterates.numpy(), Hs.numpy(), gs.numpy(), metric.numpy())
     return iterates, Hs, gs, metric, max_step
 
@@ -115,6 +117,7 @@ class UnrolledLevel(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q):
+        F_r, F_q = _pixel_major(F_r), _pixel_major(F_q)  # (B, H, W, C), kept for the backward
         iterates, Hs, gs, metric, ctx.max_step = _forward(iterations, gamma, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q)
         ctx.gamma = gamma
         ctx.save_for_backward(D_r, K_r, K_q, T, F_r, S_r, F_q, S_q, iterates, Hs, gs, metric)
@@ -127,9 +130,8 @@ class UnrolledLevel(torch.autograd.Function):
         jacobians = _update_jacobians(torch.cat([T[None], iterates[:-1]]), Hs, gs, metric, ctx.max_step)
         d_T = torch.zeros(T.shape, dtype=T.dtype)
         # the features' gradients written pixel-major, (B, H, W, C), and returned as (B, C, H, W) views
-        d_F_r, d_F_q = (torch.empty(x.shape[0], *x.shape[2:], x.shape[1], dtype=x.dtype) for x in (F_r, F_q))
-        d_S_r, d_S_q = (torch.empty(x.shape, dtype=x.dtype) for x in (S_r, S_q))
-        kernels.level_backward(_pixel_major(F_r), *_numpy(S_r, D_r, K_r), _pixel_major(F_q), *_numpy(S_q, K_q, T),
+        d_F_r, d_F_q, d_S_r, d_S_q = (torch.empty(x.shape, dtype=x.dtype) for x in (F_r, F_q, S_r, S_q))
+        kernels.level_backward(*_numpy(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T),
                                float(ctx.gamma), *_numpy(iterates, jacobians, d_iterates), d_T.numpy(),
                                d_F_r.numpy(), d_S_r.numpy(), d_F_q.numpy(), d_S_q.numpy())
         d_images = (d_F_r.permute(0, 3, 1, 2), d_S_r, d_F_q.permute(0, 3, 1, 2), d_S_q)
