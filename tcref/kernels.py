@@ -35,15 +35,16 @@ what the samples read), the per-pixel constants planar, ``(·, N)``, ``N = H W``
 Pixels that are not valid (no depth, behind the query camera, outside the query) have
 :math:`w_u = 0`: they add nothing to :math:`H, g` and receive no gradient.
 
-**Precision.** The loops over channels (but the Gram matrix :math:`G_u`, summed in float64)
-and the matrix-vector products run in the inputs' dtype, as the torch form does; the geometry
+**Precision.** The loops over channels (but the Gram matrix :math:`G_u`, summed in float64) and
+the matrix-vector products run in the inputs' dtype, as the torch form does; the geometry
 (warp, footprint, Jacobians) is computed in float64 and stored in the dtype; :math:`H` and
-:math:`g` are rounded to the dtype, and so is each pose, so that the recorded iterates are
-the ones the next iteration used. The loops may reorder sums (``FAST``): results move by rounding, not more (float32 iterates
-within 6e-7 of the torch form in ``tests/test_align.py``), but their last digits depend on
-the CPU's vector width (CI runs the notebooks a second time with the loops built for a generic
-x86-64 CPU, ``NUMBA_CPU_NAME=generic``, to show that no stored output does). The 6×6 solve
-is Gaussian elimination with partial pivoting, LAPACK's ``getrf`` algorithm.
+:math:`g` are rounded to the dtype, and so is each pose, so that the recorded iterates are the
+ones the next iteration used. The loops may reorder sums (``FAST``): results move by rounding,
+not more (float32 iterates within 6e-7 of the torch form in ``tests/test_align.py``), but their
+last digits depend on the CPU's vector width (CI runs the notebooks a second time with the
+loops built for a generic x86-64 CPU, ``NUMBA_CPU_NAME=generic``, to show that no stored output
+does). The 6×6 solve is Gaussian elimination with partial pivoting, LAPACK's ``getrf``
+algorithm.
 
 Equal to the torch form (``tcref.gauss_newton``) and to the straightforward solver of
 ``tcref.bench`` to rounding (``tests/test_align.py``: every iterate, the gradients,
