@@ -410,17 +410,11 @@ def _pose_matrix(K_q, T, b):
 
 
 @njit(cache=True, error_model="numpy")
-def _solve(H, g):
-    r"""``tcref.gauss_newton.solve`` of one system ``(6, 6)``, ``(6,)`` (float64): :math:`\delta`."""
-    trace = H[0, 0] + H[1, 1] + H[2, 2] + H[3, 3] + H[4, 4] + H[5, 5]
-    delta = np.zeros(6)
-    if not trace > 0:  # an empty system (or a NaN trace)
-        return delta
-    A = H.copy()
-    for i in range(6):
-        A[i, i] += DAMPING / 6 * trace
-    x = g.copy()
-    for col in range(6):  # Gaussian elimination with partial pivoting
+def _eliminate(A, X):
+    """``A^{-1} X`` ``(6, m)`` for ``A`` ``(6, 6)``, ``X`` ``(6, m)`` (float64): Gaussian elimination with
+    partial pivoting, each column of ``X`` as LAPACK's ``getrf`` + ``getrs`` would (inputs not changed)."""
+    A, X = A.copy(), X.copy()
+    for col in range(6):
         pivot = col
         for row in range(col + 1, 6):
             if abs(A[row, col]) > abs(A[pivot, col]):
@@ -428,33 +422,56 @@ def _solve(H, g):
         if pivot != col:
             for j in range(6):
                 A[col, j], A[pivot, j] = A[pivot, j], A[col, j]
-            x[col], x[pivot] = x[pivot], x[col]
+            for j in range(X.shape[1]):
+                X[col, j], X[pivot, j] = X[pivot, j], X[col, j]
         for row in range(col + 1, 6):
             factor = A[row, col] / A[col, col]
             for j in range(col, 6):
                 A[row, j] -= factor * A[col, j]
-            x[row] -= factor * x[col]
+            for j in range(X.shape[1]):
+                X[row, j] -= factor * X[col, j]
+    Y = np.zeros(X.shape)
     for row in range(5, -1, -1):
-        total = x[row]
-        for j in range(row + 1, 6):
-            total -= A[row, j] * delta[j]
-        delta[row] = total / A[row, row]
-    if not np.isfinite(delta.sum()):
-        delta[:] = 0.0
-    return delta
+        for m in range(X.shape[1]):
+            total = X[row, m]
+            for j in range(row + 1, 6):
+                total -= A[row, j] * Y[j, m]
+            Y[row, m] = total / A[row, row]
+    return Y
 
 
 @njit(cache=True, error_model="numpy")
-def _update(T, b, H, g, metric, max_step, T_next):
-    r"""``tcref.gauss_newton.update`` for batch element ``b``: ``T_next[b] = T[b] exp(-limit(solve(H, g)))``."""
-    delta = _solve(H, g)
-    squared = 0.0
+def _solve(H, g, with_inverse):
+    r"""``tcref.gauss_newton.solve`` of one system ``(6, 6)``, ``(6,)`` (float64): :math:`\delta`, whether
+    it is differentiable (a filled system and a finite step; else :math:`\delta = 0` with zero gradient),
+    and, if ``with_inverse``, :math:`(H + \lambda I)^{-1}` ``(6, 6)`` (else zeros)."""
+    trace = H[0, 0] + H[1, 1] + H[2, 2] + H[3, 3] + H[4, 4] + H[5, 5]
+    delta, inverse = np.zeros(6), np.zeros((6, 6))
+    if not trace > 0:  # an empty system (or a NaN trace)
+        return delta, False, inverse
+    A = H.copy()
     for i in range(6):
-        for j in range(6):
-            squared += delta[i] * metric[b, i, j] * delta[j]
-    delta /= math.sqrt(max(squared / (max_step * max_step), 1.0))
-    v, w = -delta[:3], -delta[3:]
-    theta_sq = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+        A[i, i] += DAMPING / 6 * trace
+    X = np.zeros((6, 7 if with_inverse else 1))  # g, then the identity
+    X[:, 0] = g
+    if with_inverse:
+        for i in range(6):
+            X[i, 1 + i] = 1.0
+    Y = _eliminate(A, X)
+    if not np.isfinite(Y[:, 0].sum()):
+        return delta, False, inverse
+    delta[:] = Y[:, 0]
+    if with_inverse:
+        inverse[:] = Y[:, 1:]
+    return delta, True, inverse
+
+
+@njit(cache=True, error_model="numpy")
+def _exp_coefficients(theta_sq):
+    r"""``B, C`` of ``tcref.se3.exp`` (:math:`(1 - \cos\theta)/\theta^2`, :math:`(\theta - \sin\theta)/\theta^3`)
+    and their derivatives with respect to :math:`t = \theta^2`. Below ``SMALL_ANGLE`` the values are
+    ``tcref.se3``'s series; the derivatives are series (to :math:`t^7`) below 1 rad, where the closed forms
+    lose digits to cancellation."""
     if theta_sq < SMALL_ANGLE * SMALL_ANGLE:  # the series of tcref.se3 (theta^0 .. theta^6)
         B = 1 / 2 + theta_sq * (-1 / 24 + theta_sq * (1 / 720 - theta_sq / 40320))
         C = 1 / 6 + theta_sq * (-1 / 120 + theta_sq * (1 / 5040 - theta_sq / 362880))
@@ -463,20 +480,108 @@ def _update(T, b, H, g, metric, max_step, T_next):
         half_sin = math.sin(theta / 2)
         B = 2 * half_sin * half_sin / theta_sq
         C = (theta - math.sin(theta)) / (theta_sq * theta)
-    X = np.zeros((4, 4))  # hat(-delta)
-    X[0, 1], X[0, 2], X[1, 2] = -w[2], w[1], -w[0]
-    X[1, 0], X[2, 0], X[2, 1] = w[2], -w[1], w[0]
-    X[0, 3], X[1, 3], X[2, 3] = v[0], v[1], v[2]
+    if theta_sq < 1.0:  # dB/dt = sum_k>=1 (-1)^k k t^(k-1) / (2k+2)!, dC/dt the same with (2k+3)!
+        d_B, d_C = 0.0, 0.0
+        for k in range(8, 0, -1):
+            d_B = d_B * theta_sq + (-1) ** k * k / math.gamma(2 * k + 3)
+            d_C = d_C * theta_sq + (-1) ** k * k / math.gamma(2 * k + 4)
+    else:
+        theta = math.sqrt(theta_sq)
+        sin, one_minus_cos = math.sin(theta), 1 - math.cos(theta)
+        d_B = (theta * sin - 2 * one_minus_cos) / (2 * theta_sq * theta_sq)
+        d_C = (theta * one_minus_cos - 3 * (theta - sin)) / (2 * theta_sq * theta_sq * theta)
+    return B, C, d_B, d_C
+
+
+@njit(cache=True, error_model="numpy")
+def _hat(xi):
+    r""":math:`\xi^\wedge` ``(4, 4)`` of a twist ``(v, w)`` ``(6,)``."""
+    X = np.zeros((4, 4))
+    X[0, 1], X[0, 2], X[1, 2] = -xi[5], xi[4], -xi[3]
+    X[1, 0], X[2, 0], X[2, 1] = xi[5], -xi[4], xi[3]
+    X[0, 3], X[1, 3], X[2, 3] = xi[0], xi[1], xi[2]
+    return X
+
+
+@njit(cache=True, error_model="numpy")
+def _limited_step(H, g, metric, max_step, with_jacobian):
+    r""":math:`\delta` = ``limit_step(solve(H, g))`` (float64, ``metric`` ``(6, 6)``) and, if
+    ``with_jacobian``, :math:`\partial\delta / \partial (H, g)` ``(6, 42)`` (the 36 entries of H
+    row-major, then g): with :math:`A = H + \lambda I`, :math:`\lambda = \epsilon\,\mathrm{tr}(H)/6`,
+    :math:`\partial\delta_0/\partial g = A^{-1}` and :math:`\partial\delta_0/\partial H_{ij} =
+    -A^{-1}_{:i}\,\delta_{0,j} - [i = j]\,(\epsilon/6)\,A^{-1}\delta_0`; then the trust region's
+    :math:`\delta = s\,\delta_0`, :math:`s = (\max(1, \delta_0^\top M \delta_0 / d^2))^{-1/2}`."""
+    delta, differentiable, inverse = _solve(H, g, with_jacobian)
+    squared = 0.0
+    for i in range(6):
+        for j in range(6):
+            squared += delta[i] * metric[i, j] * delta[j]
+    ratio = squared / (max_step * max_step)
+    scale = 1 / math.sqrt(max(ratio, 1.0))
+    jacobian = np.zeros((6, 42))
+    if with_jacobian and differentiable:
+        d_delta = scale * np.eye(6)  # d delta / d delta_0
+        if ratio >= 1.0:  # the clamp passes its gradient at equality, as torch's
+            d_scale = -0.5 * ratio ** -1.5 / (max_step * max_step) * ((metric + metric.T) @ delta)  # (6,)
+            for i in range(6):
+                for j in range(6):
+                    d_delta[i, j] += delta[i] * d_scale[j]
+        d_g = d_delta @ inverse  # (6, 6)
+        damped = DAMPING / 6 * (d_g @ delta)  # (6,)
+        for i in range(6):
+            for j in range(6):
+                jacobian[:, 6 * i + j] = -d_g[:, i] * delta[j]
+            jacobian[:, 7 * i] -= damped
+        jacobian[:, 36:] = d_g
+    return delta * scale, jacobian
+
+
+@njit(cache=True, error_model="numpy")
+def _update(T, H, g, metric, max_step, T_next, jacobian=None):
+    r"""``tcref.gauss_newton.update`` of one pose: ``T_next = T exp(-limit(solve(H, g)))`` (``T``
+    ``(4, 4)``, ``metric`` ``(6, 6)``). If ``jacobian`` ``(16, 58)`` is given, it is written: the
+    derivatives of the 16 entries of ``T_next`` (row-major) with respect to those of ``T``, ``H``
+    and ``g``, analytically: :math:`\partial T_{\text{next}} / \partial \xi_a = T\, \partial
+    \exp(X) / \partial \xi_a` with :math:`\exp(X) = I + X + B X^2 + C X^3` (``tcref.se3.exp``),
+    :math:`\partial X / \partial \xi_a = G_a` the generators, and :math:`B, C` functions of
+    :math:`\theta^2`."""
+    delta, d_delta = _limited_step(H, g, metric, max_step, jacobian is not None)
+    xi = -delta
+    theta_sq = xi[3] * xi[3] + xi[4] * xi[4] + xi[5] * xi[5]
+    B, C, d_B, d_C = _exp_coefficients(theta_sq)
+    X = _hat(xi)
     X2 = X @ X
-    E = np.eye(4) + X + B * X2 + C * (X2 @ X)  # exp(X) = I + X + B X^2 + C X^3 (tcref.se3.exp)
+    X3 = X2 @ X
+    E = np.eye(4) + X + B * X2 + C * X3  # exp(X) = I + X + B X^2 + C X^3 (tcref.se3.exp)
     for i in range(4):
         for j in range(4):
             total = 0.0
             for k in range(4):
-                total += T[b, i, k] * E[k, j]
-            T_next[b, i, j] = total
-
-
+                total += T[i, k] * E[k, j]
+            T_next[i, j] = total
+    if jacobian is None:
+        return
+    jacobian[:] = 0.0
+    for i in range(4):  # d T_next[i, j] / d T[i, k] = E[k, j]
+        for j in range(4):
+            for k in range(4):
+                jacobian[4 * i + j, 4 * i + k] = E[k, j]
+    T64 = np.empty((4, 4))
+    T64[:] = T
+    d_T_d_xi = np.zeros((16, 6))
+    unit = np.zeros(6)
+    for a in range(6):
+        unit[:] = 0.0
+        unit[a] = 1.0
+        G = _hat(unit)
+        d_E = G + B * (G @ X + X @ G) + C * (G @ X2 + X @ G @ X + X2 @ G)
+        if a >= 3:  # d theta^2 / d xi_a = 2 xi_a
+            d_E += 2 * xi[a] * (d_B * X2 + d_C * X3)
+        d_E = T64 @ d_E
+        for i in range(4):
+            for j in range(4):
+                d_T_d_xi[4 * i + j, a] = d_E[i, j]
+    jacobian[:, 16:] = -(d_T_d_xi @ d_delta)  # xi = -delta
 @njit(cache=True, error_model="numpy")
 def _arrays(N, C, dtype):
     """The per-pixel arrays of one batch element: the constants of :func:`_constants` (gradient, G, P, J,
@@ -510,6 +615,7 @@ def level_forward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, max_step, gamma, it
     for b in range(B):
         F, query, saliency = F_r[b].reshape(H * W, C), F_q[b].reshape(H_q * W_q, C), S_q[b, 0].reshape(H_q * W_q)
         metrics[b] = _constants(F, S_r, D_r, K_r, b, gradient, G, P, J, A, S)
+        metric = metrics[b].astype(np.float64)  # as stored, as the backward reads it
         for k in range(K):
             T = T_init if k == 0 else iterates[k - 1]
             _warp(_pose_matrix(K_q, T, b), P, H_q, W_q, u, z_safe, corner, step, weights, valid)
@@ -521,18 +627,16 @@ def level_forward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, max_step, gamma, it
                 Hs[k, b, UPPER[m, 0], UPPER[m, 1]] = H_k[m]
                 Hs[k, b, UPPER[m, 1], UPPER[m, 0]] = H_k[m]
             gs[k, b] = _matvec(J[0], weighted[0]) + _matvec(J[1], weighted[1])
-            _update(T, b, Hs[k, b].astype(np.float64), gs[k, b].astype(np.float64), metrics, max_step, iterates[k])
+            _update(T[b], Hs[k, b].astype(np.float64), gs[k, b].astype(np.float64), metric, max_step, iterates[k, b])
 
 
 @njit(cache=True, error_model="numpy")
-def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, gamma, iterates, jacobians, d_iterates,
-                   d_T, d_F_r, d_S_r, d_F_q, d_S_q):
+def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, max_step, gamma, iterates, Hs, gs, metrics,
+                   d_iterates, d_T, d_F_r, d_S_r, d_F_q, d_S_q):
     r"""The backward pass of :func:`level_forward` (``tcref.unrolled``'s equations), in reverse.
 
     Args:
-        F_r ... gamma: as :func:`level_forward`; iterates ``(K, B, 4, 4)`` its output.
-        jacobians: ``(K, B, 16, 58)`` of each update with respect to ``T_k, H_k, g_k``
-            (``tcref.unrolled._update_jacobians``).
+        F_r ... metrics: as :func:`level_forward`, with its outputs ``iterates`` ... ``metrics``.
         d_iterates: ``(K, B, 4, 4)`` the loss's gradient of every iterate.
         d_T ``(B, 4, 4)``: zero-filled; written, the gradient of ``T_init``.
         d_F_r, d_S_r, d_F_q, d_S_q: shaped as their inputs (``d_F_r``, ``d_F_q`` pixel-major); written.
@@ -546,20 +650,23 @@ def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, gamma, iterates, j
     d_S_q_u, d_robust, d_projected, d_u = np.empty(N), np.empty(N), np.empty((2, N)), np.empty((2, N))
     J_d_g, w_k = np.empty((2, N), dtype), np.empty((K, N), dtype)  # w_k, d_H_k: every iteration's w_u and d_H
     d_H_k, d_g, d_inputs, d_A = np.empty((K, 21), dtype), np.empty(6, dtype), np.empty(58), np.empty((21, N), dtype)
+    jacobian, T_next = np.empty((16, 58)), np.empty((4, 4))  # of an update with respect to T_k, H_k, g_k
     for b in range(B):
         F, query, saliency = F_r[b].reshape(N, C), F_q[b].reshape(H_q * W_q, C), S_q[b, 0].reshape(H_q * W_q)
         d_F, d_query = d_F_r[b].reshape(N, C), d_F_q[b].reshape(H_q * W_q, C)
         d_saliency = d_S_q[b, 0].reshape(H_q * W_q)
         _constants(F, S_r, D_r, K_r, b, gradient, G, P, J, A, S)
+        metric = metrics[b].astype(np.float64)
         d_F[:], d_gradient[:], d_S[:], d_query[:], d_saliency[:] = 0.0, 0.0, 0.0, 0.0, 0.0
         for k in range(K - 1, -1, -1):
             T = T_init if k == 0 else iterates[k - 1]
             # (d_iterate_k + d_T) @ jacobian_k: the gradients of T_k, H_k and g_k.
+            _update(T[b], Hs[k, b].astype(np.float64), gs[k, b].astype(np.float64), metric, max_step, T_next, jacobian)
             d_inputs[:] = 0.0
             for i in range(16):
                 d_out = d_iterates[k, b, i // 4, i % 4] + d_T[b, i // 4, i % 4]
                 for j in range(58):
-                    d_inputs[j] += d_out * jacobians[k, b, i, j]
+                    d_inputs[j] += d_out * jacobian[i, j]
             for i in range(16):
                 d_T[b, i // 4, i % 4] = d_inputs[i]
             for m in range(21):  # H is symmetric: an entry of A_u feeds (i, j) and (j, i)

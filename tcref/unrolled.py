@@ -8,9 +8,9 @@ tensors. On the CPU, :class:`UnrolledLevel` runs a level from its inputs (featur
 saliency, depth, intrinsics) through all its iterations without a graph, and
 differentiates them by hand, in reverse, with the chain rule below, both as the compiled
 loops of ``tcref.kernels``; the ``6 × 6`` part of an iteration,
-:math:`T_{k+1} = T_k \exp(-\mathrm{limit}(\mathrm{solve}(H_k, g_k)))`, is differentiated by
-autograd, for all iterations at once, recomputed from the recorded :math:`T_k, H_k, g_k`
-(:func:`_update_jacobians`). On other devices, and where the depth or the intrinsics
+:math:`T_{k+1} = T_k \exp(-\mathrm{limit}(\mathrm{solve}(H_k, g_k)))`, is differentiated
+analytically there too, from the recorded :math:`T_k, H_k, g_k` (``tcref.kernels._update``:
+its Jacobian ``(16, 58)`` with respect to :math:`T_k, H_k, g_k`). On other devices, and where the depth or the intrinsics
 need a gradient, autograd differentiates ``tcref.gauss_newton`` itself.
 
 **The forward pass** (``tcref.kernels``), per pixel :math:`u` with depth: the constants
@@ -127,35 +127,13 @@ class UnrolledLevel(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, d_iterates):
         D_r, K_r, K_q, T, F_r, S_r, F_q, S_q, iterates, Hs, gs, metric = ctx.saved_tensors
-        jacobians = _update_jacobians(torch.cat([T[None], iterates[:-1]]), Hs, gs, metric, ctx.max_step)
         d_T = torch.zeros(T.shape, dtype=T.dtype)
         # the features' gradients written pixel-major, (B, H, W, C), and returned as (B, C, H, W) views
         d_F_r, d_F_q, d_S_r, d_S_q = (torch.empty(x.shape, dtype=x.dtype) for x in (F_r, F_q, S_r, S_q))
-        kernels.level_backward(*_numpy(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T),
-                               float(ctx.gamma), *_numpy(iterates, jacobians, d_iterates), d_T.numpy(),
+        kernels.level_backward(*_numpy(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T), float(ctx.max_step), float(ctx.gamma),
+                               *_numpy(iterates, Hs, gs, metric, d_iterates), d_T.numpy(),
                                d_F_r.numpy(), d_S_r.numpy(), d_F_q.numpy(), d_S_q.numpy())
         d_images = (d_F_r.permute(0, 3, 1, 2), d_S_r, d_F_q.permute(0, 3, 1, 2), d_S_q)
         needs = ctx.needs_input_grad
         return (None, None, None, None, None, d_T if needs[5] else None,
                 *(d if need else None for d, need in zip(d_images, needs[6:])))
-
-
-def _update_jacobians(T, H, g, metric, max_step):
-    r"""The Jacobians of every iteration's :math:`T_{k+1} = ` ``update(T_k, H_k, g_k, metric)``, by one
-    batched autograd call: ``(K, B, 16, 16 + 36 + 6)``, the rows the entries of :math:`T_{k+1}`,
-    the columns those of :math:`T_k, H_k, g_k` (row-major).
-
-    The inputs of all K iterations (``T, H, g``: ``(K, B, ...)``), repeated 16 times, are one batch;
-    the vector-Jacobian product with the 16 unit cotangents gives the 16 rows. The backward pass
-    chains the iterations with one ``(1, 16) × (16, 58)`` product each, instead of differentiating
-    the ~40 small operations of ``update`` once per iteration.
-    """
-    K, B = T.shape[:2]
-    with torch.enable_grad():
-        leaves = [x.detach().reshape(1, K * B, *x.shape[2:]).expand(16, -1, *x.shape[2:]).reshape(
-            16 * K * B, *x.shape[2:]).requires_grad_(True) for x in (T, H, g)]  # (16 K B, ...)
-        metrics = metric.reshape(1, 1, B, 6, 6).expand(16, K, B, 6, 6).reshape(16 * K * B, 6, 6)
-        T_next = gauss_newton.update(*leaves, metrics, max_step)  # (16 K B, 4, 4)
-        unit = torch.eye(16, dtype=T_next.dtype, device=T_next.device)[:, None].expand(16, K * B, 16)
-        grads = torch.autograd.grad(T_next, leaves, unit.reshape(16 * K * B, 4, 4))
-    return torch.cat([x.reshape(16, K, B, -1) for x in grads], -1).permute(1, 2, 0, 3)  # (K, B, 16, 58)
