@@ -18,8 +18,9 @@ module docstring has the equations, forward and backward) runs as loops compiled
 - :func:`level_forward`: every iteration of a level, each followed by the damped solve,
   the step limit and :math:`T \exp(-\delta)` (``tcref.gauss_newton.update``) on 6×6 and 4×4
   arrays. :func:`level_backward`: the iterations in reverse, each recomputed from its
-  recorded pose and then differentiated (:func:`_weigh_backward`, :func:`_sample_backward`,
-  :func:`_warp_backward`), then the gradients of the constants (:func:`_constants_backward`).
+  recorded pose and then differentiated (the update by its analytic Jacobian, :func:`_update`,
+  then :func:`_weigh_backward`, :func:`_sample_backward`, :func:`_warp_backward`), then the
+  gradients of the constants (:func:`_constants_backward`).
 
 **Why phases.** A pixel's warp, footprint, samples and weight are a chain of dependent
 operations (a division, a floor, indexed loads, a square root): one loop doing all of them

@@ -10,8 +10,9 @@ differentiates them by hand, in reverse, with the chain rule below, both as the 
 loops of ``tcref.kernels``; the ``6 × 6`` part of an iteration,
 :math:`T_{k+1} = T_k \exp(-\mathrm{limit}(\mathrm{solve}(H_k, g_k)))`, is differentiated
 analytically there too, from the recorded :math:`T_k, H_k, g_k` (``tcref.kernels._update``:
-its Jacobian ``(16, 58)`` with respect to :math:`T_k, H_k, g_k`). On other devices, and where the depth or the intrinsics
-need a gradient, autograd differentiates ``tcref.gauss_newton`` itself.
+its Jacobian ``(16, 58)`` with respect to :math:`T_k, H_k, g_k`). On other devices, and
+where the depth or the intrinsics need a gradient, autograd differentiates
+``tcref.gauss_newton`` itself.
 
 **The forward pass** (``tcref.kernels``), per pixel :math:`u` with depth: the constants
 :math:`\nabla F_r(u)` ``(C, 2)``, :math:`J_u = J_{\text{pixel}}(P_u)` ``(2, 6)`` (:math:`P_u` the point), and
