@@ -101,6 +101,7 @@ from tcref.gauss_newton import (DAMPING, MAX_STEP, jacobian_factors, limit_step,
 from tcref.robust import huber
 
 GAMMA = 0.1  # Huber threshold, in feature units (intensity in [0, 1] for raw images)
+BACKENDS = ("auto", "reference", "compiled")  # how align runs a level's iterations (see align)
 
 
 def image_pyramid(image, levels=4):
@@ -198,7 +199,7 @@ def _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
             T_init.to(**cast))
 
 
-def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=GAMMA):
+def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=GAMMA, backend="auto"):
     r"""Register the query to the reference at one level: inverse-compositional Gauss-Newton.
 
     Minimises Eq. (photometric-error) by ``iterations`` steps
@@ -217,16 +218,20 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
         T_init: ``(B, 4, 4)`` initial ``T_q_r``; ``None`` for the identity.
         iterations: number of Gauss-Newton steps.
         gamma: Huber threshold, in feature units.
+        backend: ``"reference"`` (the plain iteration, autograd), ``"compiled"`` (the compiled CPU
+            loops; an error where they cannot run) or ``"auto"`` (compiled where they can run).
 
     Returns:
         list of ``iterations`` poses ``T_q_r``, each ``(B, 4, 4)``, the k-th after k steps.
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     F_q, S_r, S_q, D_r, K_r, K_q, T = _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init)
-    return unrolled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
+    return unrolled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma, backend)
 
 
 def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16, 12, 8, 4),
-                  gamma=GAMMA):
+                  gamma=GAMMA, backend="auto"):
     r"""Coarse-to-fine registration over the feature pyramid (paper §4: 16, 12, 8, 4 iterations).
 
     Runs :func:`align` on levels ``L-1, ..., 0``, each starting from the last pose of the
@@ -241,6 +246,7 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
         T_init: ``(B, 4, 4)`` initial ``T_q_r``; ``None`` for the identity.
         iterations: ``L`` iteration counts, **coarsest level first**.
         gamma: Huber threshold, in feature units.
+        backend: as :func:`align`.
 
     Returns:
         list of ``sum(iterations)`` poses ``T_q_r`` ``(B, 4, 4)``, coarsest level first.
@@ -260,7 +266,7 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
         iterates += align(F_r[level], S_r[level], depths[level], camera.scale_intrinsics(K_r, level),
                           F_q[level], S_q[level], camera.scale_intrinsics(K_q, level),
                           T_init=iterates[-1] if iterates else T_init,
-                          iterations=iterations[levels - 1 - level], gamma=gamma)
+                          iterations=iterations[levels - 1 - level], gamma=gamma, backend=backend)
     return iterates
 
 

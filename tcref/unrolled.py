@@ -68,7 +68,7 @@ def compiled(F_r, D_r, K_r, K_q):
             and not (torch.is_grad_enabled() and any(x.requires_grad for x in (D_r, K_r, K_q))))
 
 
-def iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma):
+def iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma, backend="auto"):
     """``iterations`` Gauss-Newton steps of one level from ``T`` ``(B, 4, 4)``: the list of iterates.
 
     The arguments are ``tcref.align.align``'s, checked and cast to one dtype and device.
@@ -78,7 +78,10 @@ def iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma):
     """
     if iterations == 0:
         return []
-    if not compiled(F_r, D_r, K_r, K_q):
+    if backend == "compiled" and not compiled(F_r, D_r, K_r, K_q):
+        raise ValueError("backend='compiled': the compiled loops need CPU float32/float64 tensors of at least "
+                         "2x2 pixels and no gradient of the depth or intrinsics; use backend='auto' or 'reference'")
+    if backend == "reference" or not compiled(F_r, D_r, K_r, K_q):
         system = gauss_newton.prepare_level(F_r, S_r, D_r, K_r, F_q, S_q, K_q)
         iterates = []
         for _ in range(iterations):
