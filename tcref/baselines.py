@@ -5,8 +5,10 @@ Every method answers the same question: given a reference frame ``r`` (RGB, SGM 
 :math:`T_{q,r}`, the pose that maps reference-frame points into the query camera
 (``tcref.se3`` conventions)? Each is a function of batched tensors,
 ``(rgb_r (B, 3, H, W), depth_r (B, 1, H, W), K_r (B, 3, 3), rgb_q, K_q) -> (T_q_r (B, 4, 4)
-float64, failed (B,) bool)``; ``failed`` marks pairs where the method gave up and
-answered the identity (counted in the benchmark, never dropped).
+float64, failed (B,) bool, scores)``; ``failed`` marks pairs where the method gave up and
+answered the identity (counted in the benchmark, never dropped), and ``scores`` is a dict of
+``(B,)`` confidences, higher = more confident (``tcref.confidence``: the PnP inlier count;
+for the direct methods the final cost, the valid share and the levels' agreement).
 
 - ``identity``: no motion, :math:`T_{q,r} = I` (the initialisation of every direct method).
 - ``orb_pnp``, ``sift_pnp``: OpenCV keypoints in both images, descriptor matching,
@@ -33,7 +35,7 @@ import cv2
 import numpy as np
 import torch
 
-from tcref import align
+from tcref import align, confidence
 from tcref import handcrafted as handcrafted_features
 
 ITERATIONS = (16, 12, 8, 4)  # Gauss-Newton iterations per level, coarsest first (paper §4)
@@ -52,9 +54,9 @@ INTENSITY_SPREAD = 0.15  # std of the standardized intensity images (their mean 
 
 
 def identity(rgb_r, depth_r, K_r, rgb_q, K_q):
-    """The no-motion baseline: :math:`T_{q,r} = I` for every pair; it never fails."""
+    """The no-motion baseline: :math:`T_{q,r} = I` for every pair; it never fails (and has no scores)."""
     B = rgb_r.shape[0]
-    return torch.eye(4, dtype=torch.float64).expand(B, 4, 4).clone(), torch.zeros(B, dtype=torch.bool)
+    return torch.eye(4, dtype=torch.float64).expand(B, 4, 4).clone(), torch.zeros(B, dtype=torch.bool), {}
 
 
 def _to_uint8_gray(rgb):
@@ -94,7 +96,8 @@ def pnp_pose(rgb_r, depth_r, K_r, rgb_q, K_q, detector="orb"):
 
     Returns:
         ``T_q_r`` ``(4, 4)`` float64 numpy array, or ``None`` when there are fewer than
-        ``MIN_INLIERS`` inliers (or too few matches to try).
+        ``MIN_INLIERS`` inliers (or too few matches to try); and the number of RANSAC
+        inliers (0 where it gave up).
     """
     make = {"orb": lambda: cv2.ORB_create(**ORB), "sift": lambda: cv2.SIFT_create(**SIFT)}
     if detector not in make:
@@ -106,7 +109,7 @@ def pnp_pose(rgb_r, depth_r, K_r, rgb_q, K_q, detector="orb"):
     d = depth[row, column] if len(uv_r) else np.zeros(0)
     keep = d > 0
     if keep.sum() < MIN_INLIERS:
-        return None
+        return None, 0
     K_r = K_r.detach().cpu().double().numpy()
     rays = np.linalg.solve(K_r, np.stack([uv_r[keep, 0], uv_r[keep, 1], np.ones(keep.sum())])).T  # (M, 3)
     p_r = rays * d[keep, None]  # (M, 3) reference-frame points
@@ -114,27 +117,28 @@ def pnp_pose(rgb_r, depth_r, K_r, rgb_q, K_q, detector="orb"):
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(p_r, uv_q[keep], K_q.detach().cpu().double().numpy(), None,
                                                  flags=cv2.SOLVEPNP_EPNP, **RANSAC)
     if not ok or inliers is None or len(inliers) < MIN_INLIERS:
-        return None
+        return None, 0
     inliers = inliers[:, 0]
     rvec, tvec = cv2.solvePnPRefineLM(p_r[inliers], uv_q[keep][inliers], K_q.detach().cpu().double().numpy(),
                                       None, rvec, tvec)
     T_q_r = np.eye(4)
     T_q_r[:3, :3] = cv2.Rodrigues(rvec)[0]
     T_q_r[:3, 3] = tvec[:, 0]
-    return T_q_r if np.isfinite(T_q_r).all() else None
+    return (T_q_r, len(inliers)) if np.isfinite(T_q_r).all() else (None, 0)
 
 
 def _pnp_batch(detector):
     def method(rgb_r, depth_r, K_r, rgb_q, K_q):
         B = rgb_r.shape[0]
-        T_q_r, failed = identity(rgb_r, depth_r, K_r, rgb_q, K_q)
+        T_q_r, failed, _ = identity(rgb_r, depth_r, K_r, rgb_q, K_q)
+        inliers = torch.zeros(B, dtype=torch.float64)
         for b in range(B):
-            T = pnp_pose(rgb_r[b], depth_r[b], K_r[b], rgb_q[b], K_q[b], detector)
+            T, inliers[b] = pnp_pose(rgb_r[b], depth_r[b], K_r[b], rgb_q[b], K_q[b], detector)
             if T is None:
                 failed[b] = True
             else:
                 T_q_r[b] = torch.from_numpy(T)
-        return T_q_r, failed
+        return T_q_r, failed, {"inliers": inliers}
     method.__doc__ = f"``pnp_pose(..., detector={detector!r})`` on each pair of a batch; identity where it fails."
     return method
 
@@ -160,51 +164,76 @@ def standardize(image):
     return 0.5 + INTENSITY_SPREAD * (image - mean) / std
 
 
-def _direct(F_r, depth_r, K_r, F_q, K_q, iterations):
-    """``align_pyramid`` of two feature pyramids without saliency, as a method's ``(T_q_r, failed)``."""
-    T_q_r = align.align_pyramid(F_r, None, depth_r, K_r, F_q, None, K_q, iterations=iterations)[-1]
-    return T_q_r.double(), torch.zeros(T_q_r.shape[0], dtype=torch.bool)
+def direct_pose(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, iterations=ITERATIONS, T_init=None):
+    """``align_pyramid`` of two feature pyramids from ``T_init`` (``None``: the identity), as a method's
+    ``(T_q_r float64, failed, scores)`` (``tcref.confidence.alignment_confidence``)."""
+    iterates = align.align_pyramid(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, T_init=T_init, iterations=iterations)
+    scores = confidence.alignment_confidence(F_r[0], None if S_r is None else S_r[0], depth_r, K_r, F_q[0],
+                                             None if S_q is None else S_q[0], K_q, iterates, iterations)
+    return iterates[-1].double(), torch.zeros(len(iterates[-1]), dtype=torch.bool), scores
+
+
+def intensity_pyramid(rgb, levels=len(ITERATIONS)):
+    """The raw-intensity method's features: standardized grayscale, 2×2 means: ``levels`` maps ``(B, 1, H_l, W_l)``."""
+    return align.image_pyramid(standardize(grayscale(rgb)), levels)
+
+
+def handcrafted_pyramid(rgb, levels=len(ITERATIONS)):
+    """The hand-made method's features (``tcref.handcrafted``, 3 channels): ``levels`` maps ``(B, 3, H_l, W_l)``."""
+    return handcrafted_features.feature_pyramid(grayscale(rgb), levels)
+
+
+DIRECT = ("intensity", "handcrafted", "warmstart", "ours_vo", "ours")  # the methods that run align_pyramid
 
 
 @torch.no_grad()
 def intensity(rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
     """Direct alignment of raw intensity: standardized grayscale pyramids (2×2 means), no saliency."""
-    return _direct(align.image_pyramid(standardize(grayscale(rgb_r)), len(iterations)), depth_r, K_r,
-                   align.image_pyramid(standardize(grayscale(rgb_q)), len(iterations)), K_q, iterations)
+    levels = len(iterations)
+    return direct_pose(intensity_pyramid(rgb_r, levels), None, depth_r, K_r, intensity_pyramid(rgb_q, levels), None,
+                   K_q, iterations)
 
 
 @torch.no_grad()
 def handcrafted(rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
     """Direct alignment of the hand-made features of ``tcref.handcrafted`` (3 channels), no saliency."""
-    return _direct(handcrafted_features.feature_pyramid(grayscale(rgb_r), len(iterations)), depth_r, K_r,
-                   handcrafted_features.feature_pyramid(grayscale(rgb_q), len(iterations)), K_q, iterations)
+    levels = len(iterations)
+    return direct_pose(handcrafted_pyramid(rgb_r, levels), None, depth_r, K_r, handcrafted_pyramid(rgb_q, levels), None,
+                   K_q, iterations)
+
+
+@torch.no_grad()
+def network_outputs(net, rgb_r, rgb_q):
+    """Features and saliency of both images in one forward pass of ``2B`` images (``net`` in eval mode):
+    ``F_r, S_r, F_q, S_q``, lists of 4 maps, ``[0]`` finest."""
+    B = rgb_r.shape[0]
+    features, saliency = net(torch.cat([rgb_r, rgb_q]).float())
+    return [f[:B] for f in features], [s[:B] for s in saliency], [f[B:] for f in features], [s[B:] for s in saliency]
 
 
 @torch.no_grad()
 def network_pose(net, rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
     r"""The learned method: features and saliency of both images, then Eq. (photometric-error).
 
-    One forward pass for the ``2B`` images (``net`` in eval mode), ``align_pyramid`` with
+    One forward pass for the ``2B`` images (:func:`network_outputs`), ``align_pyramid`` with
     identity initialisation.
 
     Returns:
         T_q_r: ``(B, 4, 4)`` float64. saliency_r, saliency_q: lists of 4 ``(B, 1, H_l, W_l)``.
     """
-    B = rgb_r.shape[0]
-    features, saliency = net(torch.cat([rgb_r, rgb_q]).float())
-    F_r, F_q = [f[:B] for f in features], [f[B:] for f in features]
-    S_r, S_q = [s[:B] for s in saliency], [s[B:] for s in saliency]
+    F_r, S_r, F_q, S_q = network_outputs(net, rgb_r, rgb_q)
     T_q_r = align.align_pyramid(F_r, S_r, depth_r.float(), K_r.float(), F_q, S_q, K_q.float(),
                                 iterations=iterations)[-1]
     return T_q_r.double(), S_r, S_q
 
 
-def network_method(net, iterations=ITERATIONS):
-    """:func:`network_pose` with ``net`` bound, as a method ``(...) -> (T_q_r, failed)``."""
-    def method(rgb_r, depth_r, K_r, rgb_q, K_q):
-        T_q_r, _, _ = network_pose(net, rgb_r, depth_r, K_r, rgb_q, K_q, iterations)
-        return T_q_r, torch.zeros(rgb_r.shape[0], dtype=torch.bool)
-    return method
+def direct_pyramids(name, networks, rgb_r, rgb_q):
+    """The inputs of direct method ``name`` (``intensity``, ``handcrafted`` or a network of ``networks``) for a
+    batch of pairs: ``F_r, S_r, F_q, S_q``, lists of maps ``[0]`` finest (``S`` ``None`` without saliency)."""
+    if name in networks:
+        return network_outputs(networks[name], rgb_r, rgb_q)
+    pyramid = {"intensity": intensity_pyramid, "handcrafted": handcrafted_pyramid}[name]
+    return pyramid(rgb_r), None, pyramid(rgb_q), None
 
 
 NAMES = {"identity": "Identity", "orb_pnp": "ORB + PnP", "sift_pnp": "SIFT + PnP",

@@ -14,7 +14,14 @@ and collects them.
   (rows: query condition, columns: reference condition, ``None`` where empty);
 - ``relative_saliency`` {class: [L0, L1, L2, L3] means} and ``relative_saliency_std`` of
   ``relative_saliency_method`` (Ours), ``relative_saliency_by_method`` for every network;
-- ``per_pair`` and ``per_triplet``: the errors of every pair and triplet, for the plots.
+- ``ceiling`` and ``ceiling_night`` {method: {"16,12,8,4": share, "0,12,8,4": ..., "0,0,8,4": ...}}: the
+  share of pairs within 0.25 m when a direct method starts *at the truth*, with the pyramid as run and
+  with its coarsest one or two levels left out (:func:`ceiling_schedules`): the bound its alignment
+  puts on it, beside ``methods`` (started at the identity);
+- ``confidence`` {method: {score: {"separation", "coverage"}}}: how well each confidence score of
+  ``tcref.confidence`` tells the pairs within 0.25 m from the rest, and success among the accepted
+  pairs as the accepted share grows;
+- ``per_pair`` and ``per_triplet``: the errors (and ``scores``) of every pair and triplet, for the plots.
 """
 
 from pathlib import Path
@@ -23,7 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from tcref import baselines, floats
+from tcref import baselines, confidence, floats
 from tcref.files import check_output, write_atomically, write_json
 from tcref.metrics import (CLASSES, condition_order, condition_pair, median_matrix, pose_errors,
                            relative_pose_error, relative_saliency, summarize, summarize_saliency)
@@ -69,16 +76,32 @@ def _frame_key(sequence, frame):
     return (sequence,) + tuple(np.round(position * 1000).astype(int).tolist())
 
 
-def _register(methods, networks, r, q):
-    """``{name: (T_q_r (B, 4, 4), failed (B,), saliency_r, saliency_q)}`` of every method on a batch."""
-    out = {}
+def ceiling_schedules(iterations=baselines.ITERATIONS):
+    """The iteration counts of the ceiling: the pyramid as run, then with its coarsest level left out, then
+    its two coarsest (``(16, 12, 8, 4)``, ``(0, 12, 8, 4)``, ``(0, 0, 8, 4)``), coarsest level first."""
+    return [tuple(iterations)] + [(0,) * k + tuple(iterations[k:]) for k in (1, 2)]
+
+
+def schedule_key(iterations):
+    """``(0, 12, 8, 4)`` -> ``"0,12,8,4"``, the key of a schedule in ``results.json``."""
+    return ",".join(map(str, iterations))
+
+
+def _register(methods, networks, r, q, T_true=None):
+    """Every method on a batch: ``{name: (T_q_r (B, 4, 4), failed (B,), scores, saliency_r, saliency_q)}``; with
+    ``T_true`` also the ceiling, ``{name: {schedule key: T_q_r}}`` of every direct method started at the truth."""
+    out, ceiling = {}, {}
     for name in methods:
-        if name in networks:
-            T, S_r, S_q = baselines.network_pose(networks[name], r["rgb"], r["depth"], r["K"], q["rgb"], q["K"])
-            out[name] = (T, torch.zeros(len(T), dtype=torch.bool), S_r, S_q)
-        else:
+        if name not in baselines.DIRECT:
             out[name] = baselines.CLASSICAL[name](r["rgb"], r["depth"], r["K"], q["rgb"], q["K"]) + (None, None)
-    return out
+            continue
+        F_r, S_r, F_q, S_q = baselines.direct_pyramids(name, networks, r["rgb"], q["rgb"])
+        inputs = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
+        out[name] = baselines.direct_pose(*inputs) + ((S_r, S_q) if name in networks else (None, None))
+        if T_true is not None:
+            ceiling[name] = {schedule_key(s): baselines.direct_pose(*inputs, iterations=s, T_init=T_true.float())[0]
+                             for s in ceiling_schedules()}
+    return out, ceiling
 
 
 def evenly_spaced(count, limit):
@@ -90,23 +113,29 @@ def evenly_spaced(count, limit):
 
 @torch.no_grad()
 def network_accuracy(net, pairs, pair_ids, batch_size=16):
-    """``summarize`` (success rates, medians, AUC) of a network on the pairs ``pair_ids`` of a ``PairDataset``.
+    """``summarize`` (success rates, medians, AUC) of a network on the pairs ``pair_ids`` of a ``PairDataset``,
+    with ``ceiling@0.25``: the share within 0.25 m when the pyramid starts at the true pose.
 
     For the periodic validation of ``python -m tcref train --val-data``: the network in eval
     mode (running BatchNorm statistics), on its own device, then back in its mode.
     """
     was_training, device = net.training, next(net.parameters()).device
     net.eval()
-    t_m, r_deg = [], []
+    t_m, r_deg, ceiling_t_m = [], [], []
     for start in range(0, len(pair_ids), batch_size):
         items = [pairs[i] for i in pair_ids[start:start + batch_size]]
         r, q = _collate([item["r"] for item in items]), _collate([item["q"] for item in items])
-        T, _, _ = baselines.network_pose(net, *(x.to(device) for x in (r["rgb"], r["depth"], r["K"], q["rgb"], q["K"])))
-        t, rot = pose_errors(T.cpu(), torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items]))
-        t_m += t.tolist()
-        r_deg += rot.tolist()
+        T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
+        F_r, S_r, F_q, S_q = baselines.network_outputs(net, r["rgb"].to(device), q["rgb"].to(device))
+        inputs = (F_r, S_r, r["depth"].float().to(device), r["K"].float().to(device), F_q, S_q,
+                  q["K"].float().to(device))
+        for start_pose, errors in ((None, (t_m, r_deg)), (T_true.float().to(device), (ceiling_t_m,))):
+            T = baselines.direct_pose(*inputs, T_init=start_pose)[0]
+            for out, error in zip(errors, pose_errors(T.cpu(), T_true)):
+                out += error.tolist()
     net.train(was_training)
-    return summarize(np.array(t_m), np.array(r_deg))
+    return {**summarize(np.array(t_m), np.array(r_deg)),
+            "ceiling@0.25": round(float((np.array(ceiling_t_m) <= 0.25).mean()), 4)}
 
 
 def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=None, batch_size=16, progress=True):
@@ -144,7 +173,8 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
                          f"{max_pairs}); python -m tcref make-data --size bundled makes 240")
     bar = tqdm(total=len(pair_ids) + len(triplet_ids), unit="pair", disable=not progress, desc="relocalizing")
 
-    errors = {m: {"t_m": [], "r_deg": [], "failed": []} for m in methods}
+    errors = {m: {"t_m": [], "r_deg": [], "failed": [], "scores": {}} for m in methods}
+    ceiling = {m: {schedule_key(s): [] for s in ceiling_schedules()} for m in methods if m in baselines.DIRECT}
     conditions_r, conditions_q, saliency = [], [], {m: {} for m in methods if m in networks}
     done = {m: {} for m in methods}  # (frame key r, frame key q) -> T_q_r of every registration made
     for start in range(0, len(pair_ids), batch_size):
@@ -153,12 +183,17 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         keys = [(_frame_key(item["sequence_r"], item["r"]), _frame_key(item["sequence_q"], item["q"]))
                 for item in items]
         T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
-        for name, (T, failed, S_r, S_q) in _register(methods, networks, r, q).items():
+        registered, from_truth = _register(methods, networks, r, q, T_true)
+        for name, (T, failed, scores, S_r, S_q) in registered.items():
             done[name].update(zip(keys, T))
             t, rot = pose_errors(T, T_true)
             errors[name]["t_m"] += t.tolist()
             errors[name]["r_deg"] += rot.tolist()
             errors[name]["failed"] += failed.tolist()
+            for score, values in scores.items():
+                errors[name]["scores"].setdefault(score, []).extend(values.tolist())
+            for key, T_end in from_truth.get(name, {}).items():
+                ceiling[name][key] += pose_errors(T_end, T_true)[0].tolist()
             if S_r is not None:  # relative saliency of each distinct frame, once
                 for frames, S, side in ((r, S_r, "r"), (q, S_q, "q")):
                     ratios = relative_saliency(S, frames["labels"], CLASSES.values())
@@ -182,7 +217,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
                     wanted[key] = (item[side], item["q"])
         if wanted:
             r, q = _collate([f[0] for f in wanted.values()]), _collate([f[1] for f in wanted.values()])
-            for name, (T, _, _, _) in _register(methods, networks, r, q).items():
+            for name, (T, _, _, _, _) in _register(methods, networks, r, q)[0].items():
                 done[name].update(zip(wanted, T))
         T_r0_r1 = torch.stack([torch.as_tensor(item["T_r0_r1"], dtype=torch.float64) for item in items])
         T_q_r0 = torch.stack([torch.as_tensor(item["T_q_r0"], dtype=torch.float64) for item in items])
@@ -197,6 +232,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     bar.close()
     results = _results(root, methods, errors, conditions_r, conditions_q, saliency,
                        loop, loop_truth, triplet_conditions_r, triplet_conditions_q)
+    results.update(_ceiling_and_confidence(errors, ceiling, results["per_pair"]))
     return {"test_pairs": len(pairs), "test_triplets": len(triplets), **results}
 
 
@@ -238,6 +274,41 @@ def _results(root, methods, errors, conditions_r, conditions_q, saliency, loop, 
         results["relative_saliency_method"] = main_method
         results["relative_saliency_by_method"] = by_method
     return results
+
+
+def _ceiling_and_confidence(errors, ceiling, per_pair):
+    """``ceiling`` (and ``ceiling_night``): success of each direct method started at the truth, per schedule;
+    ``confidence``: per method and score, its ``separation`` of the pairs within 0.25 m from the rest and its
+    ``coverage`` curve (``tcref.confidence``); the scores of every pair go into ``per_pair["scores"]``."""
+    night = np.array(["night" in pair for pair in zip(per_pair["condition_r"], per_pair["condition_q"])])
+
+    def within(t_m, mask):  # share of the masked pairs within 0.25 m, None if there are none
+        t_m = np.array(t_m)[mask]
+        return round(float((t_m <= 0.25).mean()), 4) if len(t_m) else None
+
+    rates = {subset: {m: {key: within(t_m, mask) for key, t_m in schedules.items()} for m, schedules in ceiling.items()}
+             for subset, mask in (("all", np.ones_like(night)), ("night", night))}
+    confident, scores = {}, {}
+    for m, e in errors.items():
+        success = np.array(e["t_m"]) <= 0.25
+        confident[m] = {score: {"separation": confidence.separation(values, success),
+                                "coverage": confidence.coverage_curve(values, success)}
+                        for score, values in e["scores"].items()}
+        scores[m] = {score: [round(v, 6) if np.isfinite(v) else None for v in values]
+                     for score, values in e["scores"].items()}
+    per_pair["scores"] = scores
+    return {"ceiling": rates["all"], "ceiling_night": rates["night"], "confidence": confident}
+
+
+def format_ceiling(results):
+    """The ceiling as aligned text: within 0.25 m from the identity, then from the truth per schedule."""
+    keys = list(next(iter(results["ceiling"].values()), {}))
+    header = f"{'method':<14}{'identity':>10}" + "".join(f"{'truth ' + k:>18}" for k in keys)
+    lines = ["within 0.25 m, started at", header, "-" * len(header)]
+    for m, row in results["ceiling"].items():
+        lines.append(f"{baselines.NAMES.get(m, m):<14}{results['methods'][m]['success@0.25']:>10.1%}"
+                     + "".join(f"{row[k]:>18.1%}" for k in keys))
+    return "\n".join(lines)
 
 
 def format_table(results, subset="methods"):
@@ -319,6 +390,8 @@ def main(args):
     results = run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets,
                             args.batch_size, progress=not args.quiet)
     print(format_table(results))
+    if results["ceiling"]:
+        print(format_ceiling(results))
     paths = write_outputs(results, args.out or Path(args.data) / "results")
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0

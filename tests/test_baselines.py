@@ -23,9 +23,9 @@ def args(scene, dtype=torch.float64):
 
 @pytest.mark.parametrize("method", [baselines.orb_pnp, baselines.sift_pnp])
 def test_pnp_recovers_a_known_pose(scene, method):
-    T, failed = method(*args(scene))
+    T, failed, scores = method(*args(scene))
     t, r = pose_errors(T, scene["T_q_r"])
-    assert not failed.any()
+    assert not failed.any() and (scores["inliers"] >= baselines.MIN_INLIERS).all()
     assert t.max() < 0.05 and r.max() < 0.5  # metres, degrees (keypoints are found to ~0.1 px)
 
 
@@ -33,23 +33,24 @@ def test_pnp_falls_back_to_identity_on_a_textureless_pair(scene):
     rgb_r, depth_r, K_r, rgb_q, K_q = args(scene)
     flat = torch.full_like(rgb_r, 0.5)
     for method in (baselines.orb_pnp, baselines.sift_pnp):
-        T, failed = method(flat, depth_r, K_r, flat, K_q)
+        T, failed, scores = method(flat, depth_r, K_r, flat, K_q)
         assert failed.all() and torch.equal(T, torch.eye(4, dtype=torch.float64).expand(2, 4, 4))
-    assert baselines.pnp_pose(flat[0], depth_r[0], K_r[0], flat[0], K_q[0], "sift") is None
+        assert (scores["inliers"] == 0).all()
+    assert baselines.pnp_pose(flat[0], depth_r[0], K_r[0], flat[0], K_q[0], "sift") == (None, 0)
     with pytest.raises(ValueError, match="detector"):
         baselines.pnp_pose(flat[0], depth_r[0], K_r[0], flat[0], K_q[0], "surf")
 
 
 def test_intensity_alignment_recovers_a_known_pose(scene):
-    T, failed = baselines.intensity(*args(scene, torch.float32))
+    T, failed, _ = baselines.intensity(*args(scene, torch.float32))
     t, r = pose_errors(T, scene["T_q_r"])
     # (the standardization differs slightly between r and q: the warped reference has black borders)
     assert not failed.any() and t.max() < 5e-3 and r.max() < 0.05
 
 
 def test_identity_answers_no_motion(scene):
-    T, failed = baselines.identity(*args(scene))
-    assert torch.equal(T, torch.eye(4, dtype=torch.float64).expand(2, 4, 4)) and not failed.any()
+    T, failed, scores = baselines.identity(*args(scene))
+    assert torch.equal(T, torch.eye(4, dtype=torch.float64).expand(2, 4, 4)) and not failed.any() and scores == {}
     t, _ = pose_errors(T, scene["T_q_r"])
     assert torch.allclose(t, se3.inv(scene["T_q_r"])[:, :3, 3].norm(dim=-1))
 

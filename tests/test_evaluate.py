@@ -131,6 +131,21 @@ def test_benchmark_on_exact_pairs(fake_data):
     assert set(results["relative_saliency"]) == {"car", "person", "building"}
     assert results["relative_saliency_method"] == "ours_vo"
     assert results["relative_saliency_by_method"]["ours_vo"]["images"]["car"] == 6  # 3 r + 3 q frames
+    # the ceiling: every direct method started at the truth, the pyramid as run and without its coarse levels
+    assert list(results["ceiling"]) == ["intensity", "handcrafted", "ours_vo"]
+    assert results["ceiling"]["intensity"] == {"16,12,8,4": 1.0, "0,12,8,4": 1.0, "0,0,8,4": 1.0}
+    assert results["ceiling_night"]["intensity"]["0,0,8,4"] == 1.0
+    # confidence: a score per pair for the direct and PnP methods; nothing to separate when all succeed
+    assert set(results["confidence"]["intensity"]) == {"cost", "valid", "levels"}
+    assert results["confidence"]["intensity"]["cost"]["separation"] is None
+    assert results["confidence"]["intensity"]["cost"]["coverage"][-1] == [1.0, 1.0]
+    assert set(results["confidence"]["sift_pnp"]) == {"inliers"} and results["confidence"]["identity"] == {}
+    assert len(results["per_pair"]["scores"]["handcrafted"]["levels"]) == 3
+
+
+def test_ceiling_schedules_leave_out_the_coarse_levels():
+    assert evaluate.ceiling_schedules((16, 12, 8, 4)) == [(16, 12, 8, 4), (0, 12, 8, 4), (0, 0, 8, 4)]
+    assert evaluate.schedule_key((0, 12, 8, 4)) == "0,12,8,4"
 
 
 def test_figure_panels_merge_same_condition_and_name_small_groups(fake_data):

@@ -43,7 +43,7 @@ def test_features_are_in_the_unit_range_and_follow_the_edges():
 def test_handcrafted_alignment_recovers_a_known_pose():
     T_q_r = se3.exp(torch.tensor([[0.3, -0.1, 0.5, 0.02, -0.05, 0.01]], dtype=torch.float64))
     s = bench.analytic_scene(1, 3, T_q_r=T_q_r, seed=3)
-    T, failed = baselines.handcrafted(s["F_r"].float(), s["D_r"].float(), s["K"].float(), s["F_q"].float(),
+    T, failed, _ = baselines.handcrafted(s["F_r"].float(), s["D_r"].float(), s["K"].float(), s["F_q"].float(),
                                       s["K"].float())
     t, r = pose_errors(T, T_q_r)
     assert not failed.any() and t.max() < 0.01 and r.max() < 0.1
