@@ -238,5 +238,12 @@ def direct_pyramids(name, networks, rgb_r, rgb_q):
 
 NAMES = {"identity": "Identity", "orb_pnp": "ORB + PnP", "sift_pnp": "SIFT + PnP",
          "intensity": "Raw intensity", "handcrafted": "Hand-made", "warmstart": "Warm start", "ours_vo": "Ours (VO)", "ours": "Ours"}  # key -> label
+
+def label(method):
+    """The display name of a method key, e.g. ``"ours"`` -> ``"Ours"``, ``"ours+fallback"`` -> ``"Ours + fallback"``."""
+    base, _, suffix = method.partition("+")
+    return NAMES.get(base, base) + (f" + {suffix}" if suffix else "")
+
+
 CLASSICAL = {"identity": identity, "orb_pnp": orb_pnp, "sift_pnp": sift_pnp, "intensity": intensity,
              "handcrafted": handcrafted}

@@ -138,7 +138,8 @@ def network_accuracy(net, pairs, pair_ids, batch_size=16):
             "ceiling@0.25": round(float((np.array(ceiling_t_m) <= 0.25).mean()), 4)}
 
 
-def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=None, batch_size=16, progress=True):
+def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=None, batch_size=16, progress=True,
+                  fallback=None):
     """Relocalize the test pairs (and register the test triplets) of ``root`` with every method.
 
     Args:
@@ -149,6 +150,9 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
             (``None``: all; 0 triplets: no relative pose error).
         batch_size: pairs per batch of the direct methods.
         progress: show a tqdm bar.
+        fallback: ``{method: (score, threshold)}``: also report ``"<method>+fallback"``, the method answering
+            its starting pose (the identity) on the pairs whose ``tcref.confidence`` score is below the
+            threshold (pairs only: not in the relative pose error).
 
     Returns:
         the ``results.json`` dict (module docstring).
@@ -173,7 +177,14 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
                          f"{max_pairs}); python -m tcref make-data --size bundled makes 240")
     bar = tqdm(total=len(pair_ids) + len(triplet_ids), unit="pair", disable=not progress, desc="relocalizing")
 
+    fallback = fallback or {}
+    for m, (score, _) in fallback.items():
+        scores = confidence.DIRECT_SCORES if m in baselines.DIRECT else confidence.PNP_SCORES if "pnp" in m else ()
+        if m not in methods or score not in scores:
+            raise ValueError(f"fallback: expected a method that runs ({', '.join(methods)}) and one of its "
+                             f"confidence scores, got {m}:{score}")
     errors = {m: {"t_m": [], "r_deg": [], "failed": [], "scores": {}} for m in methods}
+    start_errors = {"t_m": [], "r_deg": []}  # of the starting pose, the identity: what a fallback answers
     ceiling = {m: {schedule_key(s): [] for s in ceiling_schedules()} for m in methods if m in baselines.DIRECT}
     conditions_r, conditions_q, saliency = [], [], {m: {} for m in methods if m in networks}
     done = {m: {} for m in methods}  # (frame key r, frame key q) -> T_q_r of every registration made
@@ -183,6 +194,8 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         keys = [(_frame_key(item["sequence_r"], item["r"]), _frame_key(item["sequence_q"], item["q"]))
                 for item in items]
         T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
+        for key, error in zip(("t_m", "r_deg"), pose_errors(torch.eye(4, dtype=torch.float64).expand_as(T_true), T_true)):
+            start_errors[key] += error.tolist()
         registered, from_truth = _register(methods, networks, r, q, T_true)
         for name, (T, failed, scores, S_r, S_q) in registered.items():
             done[name].update(zip(keys, T))
@@ -230,9 +243,16 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         triplet_conditions_q += [item["condition_q"] for item in items]
         bar.update(len(items))
     bar.close()
+    for m, (score, threshold) in fallback.items():
+        accept = np.array(errors[m]["scores"][score]) >= threshold
+        errors[f"{m}+fallback"] = {"scores": {}, "failed": (~accept).tolist(),
+                                   **{key: np.where(accept, errors[m][key], start_errors[key]).tolist()
+                                      for key in ("t_m", "r_deg")}}
     results = _results(root, methods, errors, conditions_r, conditions_q, saliency,
                        loop, loop_truth, triplet_conditions_r, triplet_conditions_q)
     results.update(_ceiling_and_confidence(errors, ceiling, results["per_pair"]))
+    results["fallback"] = {f"{m}+fallback": {"score": score, "threshold": threshold}
+                           for m, (score, threshold) in fallback.items()}
     return {"test_pairs": len(pairs), "test_triplets": len(triplets), **results}
 
 
@@ -241,24 +261,25 @@ def _results(root, methods, errors, conditions_r, conditions_q, saliency, loop, 
     order = condition_order(conditions_r + conditions_q + loop_r + loop_q)
     keys = [condition_pair(a, b, order) for a, b in zip(conditions_r, conditions_q)]
     night = np.array(["night" in (a, b) for a, b in zip(conditions_r, conditions_q)], dtype=bool)
-    table = {m: np.array([errors[m]["t_m"], errors[m]["r_deg"]]) for m in methods}  # (2, N)
+    pair_methods = list(errors)  # the methods, then any "<method>+fallback"
+    table = {m: np.array([errors[m]["t_m"], errors[m]["r_deg"]]) for m in pair_methods}  # (2, N)
     by_condition = {}
     for key in sorted(set(keys), key=lambda k: [order.index(c) for c in k.split("/")]):
         mask = np.array([k == key for k in keys])
-        by_condition[key] = {m: summarize(*table[m][:, mask]) for m in methods}
+        by_condition[key] = {m: summarize(*table[m][:, mask]) for m in pair_methods}
     results = {
         "data": str(root), "pairs": len(keys), "triplets": len(loop_r),
-        "methods": {m: summarize(*table[m]) for m in methods},
-        "night": {m: summarize(*table[m][:, night]) for m in methods},
-        "failures": {m: int(sum(errors[m]["failed"])) for m in methods},
+        "methods": {m: summarize(*table[m]) for m in pair_methods},
+        "night": {m: summarize(*table[m][:, night]) for m in pair_methods},
+        "failures": {m: int(sum(errors[m]["failed"])) for m in pair_methods},
         "by_condition": by_condition,
         "relative_pose_error": {"conditions": order, "rows": "query condition", "columns": "reference condition",
                                 "methods": {m: {"median_m": round(float(np.median(loop[m])), 4) if loop[m] else None,
                                                 "matrix": median_matrix(loop[m], loop_q, loop_r, order)}
                                             for m in methods}},
         "per_pair": {"condition_r": conditions_r, "condition_q": conditions_q,
-                     "t_m": {m: [round(x, 5) for x in errors[m]["t_m"]] for m in methods},
-                     "r_deg": {m: [round(x, 4) for x in errors[m]["r_deg"]] for m in methods}},
+                     "t_m": {m: [round(x, 5) for x in errors[m]["t_m"]] for m in pair_methods},
+                     "r_deg": {m: [round(x, 4) for x in errors[m]["r_deg"]] for m in pair_methods}},
         "per_triplet": {"condition_r": loop_r, "condition_q": loop_q,
                         "relative_pose_error_m": {m: [round(x, 5) for x in loop[m]] for m in methods},
                         "t_m_q_r0": {m: [round(x, 5) for x in loop_truth[m]] for m in methods}},
@@ -306,7 +327,7 @@ def format_ceiling(results):
     header = f"{'method':<14}{'identity':>10}" + "".join(f"{'truth ' + k:>18}" for k in keys)
     lines = ["within 0.25 m, started at", header, "-" * len(header)]
     for m, row in results["ceiling"].items():
-        lines.append(f"{baselines.NAMES.get(m, m):<14}{results['methods'][m]['success@0.25']:>10.1%}"
+        lines.append(f"{baselines.label(m):<14}{results['methods'][m]['success@0.25']:>10.1%}"
                      + "".join(f"{row[k]:>18.1%}" for k in keys))
     return "\n".join(lines)
 
@@ -319,7 +340,7 @@ def format_table(results, subset="methods"):
     for m, row in results[subset].items():
         if row["n"] == 0:
             continue
-        lines.append(f"{baselines.NAMES.get(m, m):<14}{row['success@0.1']:>8.1%}{row['success@0.25']:>9.1%}"
+        lines.append(f"{baselines.label(m):<14}{row['success@0.1']:>8.1%}{row['success@0.25']:>9.1%}"
                      f"{row['success@0.5']:>8.1%}{row['median_t_m']:>8.3f} m{row['median_r_deg']:>8.2f}°"
                      f"{row['auc@1m']:>8.3f}{row['n']:>5}")
     return "\n".join(lines)
@@ -358,7 +379,22 @@ def configure_parser(parser):
     parser.add_argument("--batch-size", type=int, default=16, help="pairs per batch (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: %(default)s; the "
                         "tensors are small, and more threads ran slower on a busy 2-core machine)")
+    parser.add_argument("--fallback", nargs="+", default=[], metavar="METHOD:SCORE:THRESHOLD",
+                        help="also report METHOD answering the identity where its confidence SCORE (cost, valid, "
+                             "levels; inliers for PnP) is below THRESHOLD, e.g. ours:cost:-0.05")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def parse_fallback(texts):
+    """``["ours:cost:-0.05"]`` -> ``{"ours": ("cost", -0.05)}`` (``--fallback``)."""
+    fallback = {}
+    for text in texts:
+        try:
+            method, score, threshold = text.split(":")
+            fallback[method] = (score, float(threshold))
+        except ValueError:
+            raise ValueError(f"--fallback: expected METHOD:SCORE:THRESHOLD, e.g. ours:cost:-0.05, got {text!r}") from None
+    return fallback
 
 
 def use_file_backend():
@@ -388,7 +424,7 @@ def main(args):
     methods = args.methods.split(",") if args.methods else None
     print(floats.describe())
     results = run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets,
-                            args.batch_size, progress=not args.quiet)
+                            args.batch_size, progress=not args.quiet, fallback=parse_fallback(args.fallback))
     print(format_table(results))
     if results["ceiling"]:
         print(format_ceiling(results))

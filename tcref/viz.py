@@ -11,7 +11,7 @@ import math
 import matplotlib.pyplot as plt
 import numpy as np
 
-from tcref.baselines import NAMES
+from tcref.baselines import label
 from tcref.metrics import condition_order, condition_pair
 
 COLOURS = {"identity": "0.6", "orb_pnp": "tab:orange", "sift_pnp": "tab:brown", "intensity": "tab:purple",
@@ -31,8 +31,9 @@ def plot_cumulative(ax, errors, title="", max_error=1.0):
     x = np.linspace(0, max_error, 201)
     for method, e in errors.items():
         e = np.sort(np.asarray(e, dtype=np.float64))
-        ax.plot(x, np.searchsorted(e, x, side="right") / max(len(e), 1), color=COLOURS.get(method),
-                label=NAMES.get(method, method), lw=2 if method == "ours" else 1.3)
+        base = method.partition("+")[0]  # "<method>+fallback": the method's colour, dashed
+        ax.plot(x, np.searchsorted(e, x, side="right") / max(len(e), 1), color=COLOURS.get(base),
+                ls="--" if base != method else "-", label=label(method), lw=2 if base == "ours" else 1.3)
     ax.set(xlim=(0, max_error), ylim=(0, 1), xlabel="translation error threshold (m)",
            ylabel="fraction of pairs", title=title)
     ax.grid(alpha=0.3)
@@ -132,7 +133,7 @@ def figure_relative_pose_error(results, methods=("identity", "ours_vo", "ours"))
                 ax.text(j, i, f"{v:.2f}\n{counts[i, j]}", ha="center", va="center", fontsize=6.5, linespacing=1.1,
                         color="white" if v > 0.6 * top else "black")
         ax.set(xticks=range(len(conditions)), yticks=range(len(conditions)), xlabel="reference condition",
-               ylabel="query condition", title=f"{NAMES.get(m, m)}: median {rpe['methods'][m]['median_m']:.3f} m")
+               ylabel="query condition", title=f"{label(m)}: median {rpe['methods'][m]['median_m']:.3f} m")
         ax.set_xticklabels(conditions, rotation=45, ha="right")
         ax.set_yticklabels(conditions)
         ax.label_outer()
@@ -166,7 +167,7 @@ def figure_relative_saliency(results, method=None):
     figure, ax = plt.subplots(figsize=(9, 3.8))
     entry = results["relative_saliency_by_method"][method]
     plot_relative_saliency(ax, entry["mean"], entry["std"],
-                           f"Relative saliency weight per class and level, {NAMES.get(method, method)}")
+                           f"Relative saliency weight per class and level, {label(method)}")
     figure.tight_layout()
     return figure
 

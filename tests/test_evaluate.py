@@ -143,6 +143,23 @@ def test_benchmark_on_exact_pairs(fake_data):
     assert len(results["per_pair"]["scores"]["handcrafted"]["levels"]) == 3
 
 
+def test_fallback_answers_the_identity_below_the_threshold(fake_data, capsys):
+    everything = {"intensity": ("cost", float("inf"))}  # no pair is confident enough: all answer the identity
+    results = evaluate.run_benchmark(fake_data, {}, methods=["identity", "intensity"], max_triplets=0,
+                                     progress=False, fallback=everything)
+    assert results["per_pair"]["t_m"]["intensity+fallback"] == results["per_pair"]["t_m"]["identity"]
+    assert results["failures"]["intensity+fallback"] == 3
+    assert results["fallback"] == {"intensity+fallback": {"score": "cost", "threshold": float("inf")}}
+    results = evaluate.run_benchmark(fake_data, {}, methods=["intensity"], max_triplets=0, progress=False,
+                                     fallback={"intensity": ("levels", -float("inf"))})  # every pair accepted
+    assert results["methods"]["intensity+fallback"] == results["methods"]["intensity"]
+    assert "Raw intensity + fallback" in evaluate.format_table(results)
+    with pytest.raises(ValueError, match="fallback"):
+        evaluate.run_benchmark(fake_data, {}, methods=["identity"], progress=False, fallback={"identity": ("cost", 0)})
+    assert cli.main(["evaluate", "--data", str(fake_data), "--checkpoint", "--fallback", "intensity:cost"]) == 2
+    assert "METHOD:SCORE:THRESHOLD" in capsys.readouterr().err
+
+
 def test_ceiling_schedules_leave_out_the_coarse_levels():
     assert evaluate.ceiling_schedules((16, 12, 8, 4)) == [(16, 12, 8, 4), (0, 12, 8, 4), (0, 0, 8, 4)]
     assert evaluate.schedule_key((0, 12, 8, 4)) == "0,12,8,4"
