@@ -324,23 +324,23 @@ def _ceiling_and_confidence(errors, ceiling, per_pair):
 def format_ceiling(results):
     """The ceiling as aligned text: within 0.25 m from the identity, then from the truth per schedule."""
     keys = list(next(iter(results["ceiling"].values()), {}))
-    header = f"{'method':<14}{'identity':>10}" + "".join(f"{'truth ' + k:>18}" for k in keys)
+    header = f"{'method':<17}{'identity':>10}" + "".join(f"{'truth ' + k:>18}" for k in keys)
     lines = ["within 0.25 m, started at", header, "-" * len(header)]
     for m, row in results["ceiling"].items():
-        lines.append(f"{baselines.label(m):<14}{results['methods'][m]['success@0.25']:>10.1%}"
+        lines.append(f"{baselines.label(m):<17}{results['methods'][m]['success@0.25']:>10.1%}"
                      + "".join(f"{row[k]:>18.1%}" for k in keys))
     return "\n".join(lines)
 
 
 def format_table(results, subset="methods"):
     """The accuracy table of ``results[subset]`` as aligned text (one row per method)."""
-    header = (f"{'method':<14}{'<0.1 m':>8}{'<0.25 m':>9}{'<0.5 m':>8}{'median t':>10}{'median R':>10}"
+    header = (f"{'method':<17}{'<0.1 m':>8}{'<0.25 m':>9}{'<0.5 m':>8}{'median t':>10}{'median R':>10}"
               f"{'AUC@1m':>8}{'n':>5}")
     lines = [header, "-" * len(header)]
     for m, row in results[subset].items():
         if row["n"] == 0:
             continue
-        lines.append(f"{baselines.label(m):<14}{row['success@0.1']:>8.1%}{row['success@0.25']:>9.1%}"
+        lines.append(f"{baselines.label(m):<17}{row['success@0.1']:>8.1%}{row['success@0.25']:>9.1%}"
                      f"{row['success@0.5']:>8.1%}{row['median_t_m']:>8.3f} m{row['median_r_deg']:>8.2f}°"
                      f"{row['auc@1m']:>8.3f}{row['n']:>5}")
     return "\n".join(lines)
