@@ -172,6 +172,26 @@ def figure_relative_saliency(results, method=None):
     return figure
 
 
+def figure_coverage(results):
+    """Success within 0.25 m among the accepted pairs against the share accepted, most confident first: each
+    method with the confidence score that separates its successes best (``results["confidence"]``)."""
+    figure, ax = plt.subplots(figsize=(6, 4))
+    for method, scores in results["confidence"].items():
+        rated = {score: entry for score, entry in scores.items() if entry["separation"] is not None}
+        if not rated:
+            continue
+        score = max(rated, key=lambda name: rated[name]["separation"])
+        share, success = np.array(rated[score]["coverage"]).T
+        ax.plot(share, success, marker=".", color=COLOURS.get(method), lw=2 if method == "ours" else 1.3,
+                label=f"{label(method)} ({score}, separation {rated[score]['separation']:.2f})")
+    ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="share of pairs accepted (most confident first)",
+           ylabel="within 0.25 m among the accepted", title=f"Coverage against accuracy ({results['pairs']} pairs)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    figure.tight_layout()
+    return figure
+
+
 def benchmark_figures(results):
     """Every figure that ``python -m tcref evaluate`` writes: ``{file stem: figure}``."""
     figures = {"cumulative_accuracy": figure_cumulative(results),
@@ -180,6 +200,8 @@ def benchmark_figures(results):
         figures["relative_pose_error"] = figure_relative_pose_error(results)
     if "relative_saliency_by_method" in results:
         figures["relative_saliency"] = figure_relative_saliency(results)
+    if any(results["confidence"].values()):
+        figures["coverage"] = figure_coverage(results)
     return figures
 
 

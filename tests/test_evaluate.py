@@ -193,7 +193,7 @@ def test_cli_writes_results_and_plots(fake_data, capsys):
     results = json.loads((out / "results.json").read_text())
     assert list(results["methods"]) == ["identity", "ours_vo", "ours"]
     assert results["methods"]["ours"]["n"] == 2 and results["relative_saliency_method"] == "ours"
-    assert sorted(p.name for p in out.iterdir()) == ["cumulative_accuracy.png", "cumulative_accuracy_by_condition.png",
+    assert sorted(p.name for p in out.iterdir()) == ["coverage.png", "cumulative_accuracy.png", "cumulative_accuracy_by_condition.png",
                                                      "relative_pose_error.png", "relative_saliency.png", "results.json"]
     assert "Ours (VO)" in capsys.readouterr().out
     assert cli.main(["evaluate", "--data", str(fake_data), "--checkpoint", checkpoints[0], checkpoints[0]]) == 2
