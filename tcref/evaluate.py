@@ -5,7 +5,7 @@ are defined in :mod:`tcref.metrics`; this module runs the methods of
 :mod:`tcref.baselines` and the trained networks on the pairs and triplets of a dataset
 and collects them.
 
-``results.json`` (``python -m tcref evaluate``; ``n`` pairs per row):
+``results.json`` (``python -m tcref evaluate``; ``n`` pairs per row; ``data`` is the dataset folder's name):
 
 - ``methods``, ``night`` (pairs with a night frame), ``by_condition`` ({"sunny/night": ...}):
   per method ``success@0.1``, ``success@0.25``, ``success@0.5``, ``median_t_m``,
@@ -268,7 +268,7 @@ def _results(root, methods, errors, conditions_r, conditions_q, saliency, loop, 
         mask = np.array([k == key for k in keys])
         by_condition[key] = {m: summarize(*table[m][:, mask]) for m in pair_methods}
     results = {
-        "data": str(root), "pairs": len(keys), "triplets": len(loop_r),
+        "data": Path(root).name, "pairs": len(keys), "triplets": len(loop_r),
         "methods": {m: summarize(*table[m]) for m in pair_methods},
         "night": {m: summarize(*table[m][:, night]) for m in pair_methods},
         "failures": {m: int(sum(errors[m]["failed"])) for m in pair_methods},
