@@ -10,6 +10,7 @@ place that opens a checkpoint.
 
 import json
 import os
+import zipfile
 from pathlib import Path
 
 
@@ -32,7 +33,8 @@ def check_output(path, option, folder=False):
 
     Raises:
         ValueError: naming ``option`` and ``path``, when ``path`` is a folder where a file is
-        expected (a file where a folder is expected), or a parent of it is a file.
+        expected (a file where a folder is expected), a parent of it is a file, or its
+        nearest existing folder cannot be written.
     """
     path = Path(path)
     if path.exists() and path.is_dir() != folder:
@@ -43,6 +45,8 @@ def check_output(path, option, folder=False):
         parent = parent.parent
     if not parent.is_dir():
         raise ValueError(f"{option} {path}: {parent} is a file, so nothing can be written below it")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {path}: the folder {parent} is not writable here")
 
 
 TRAIN_CHECKPOINT = "a checkpoint written by python -m tcref train"
@@ -55,12 +59,13 @@ def read_checkpoint(path, map_location="cpu", expected=TRAIN_CHECKPOINT):
     Raises:
         FileNotFoundError: no such file.
         ValueError: naming the file, when it is a folder, not a torch checkpoint, truncated,
-        or holds something other than a dict.
+        holds something other than a dict, or holds objects that ``weights_only`` refuses
+        (then with torch's reason).
     """
     import torch  # here: writing files needs no torch (make-data runs without it)
 
     path = Path(path)
-    expected = f"expected {expected} (complete, not truncated)"
+    what, expected = expected, f"expected {expected} (complete, not truncated)"
     if path.is_dir():
         raise ValueError(f"{path}: is a folder; {expected}")
     if not path.exists():
@@ -68,7 +73,13 @@ def read_checkpoint(path, map_location="cpu", expected=TRAIN_CHECKPOINT):
     try:
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as error:  # torch.load raises UnpicklingError, RuntimeError, EOFError, ... by file
-        raise ValueError(f"{path}: not a readable torch checkpoint ({type(error).__name__}); {expected}") from None
+        reason = str(error).split("WeightsUnpickler error:")[-1].strip()  # torch's reason, its first sentence
+        reason = reason.splitlines()[0].split(". ")[0] if reason else ""
+        if "Unsupported global" in reason and zipfile.is_zipfile(path):  # complete, holds what it may not load
+            raise ValueError(f"{path}: torch refuses to load it with weights_only=True ({reason}); "
+                             f"expected {what}, which holds only tensors and plain values") from None
+        reason = f"{type(error).__name__}: {reason}" if reason else type(error).__name__
+        raise ValueError(f"{path}: not a readable torch checkpoint ({reason}); {expected}") from None
     if not isinstance(checkpoint, dict):
         raise ValueError(f"{path}: holds a {type(checkpoint).__name__}, not a dict; {expected}")
     return checkpoint

@@ -1,5 +1,6 @@
 """tcref.files: atomic writes, the checks of output paths, and the one reader of checkpoints."""
 
+import os
 from pathlib import Path
 
 import pytest
@@ -45,6 +46,25 @@ def test_network_load_raises_value_error_naming_the_file(tmp_path, kind):
         FeatureSaliencyNet.load(path)
 
 
+class Pickled:  # an object that a weights-only load refuses
+    pass
+
+
+def test_read_checkpoint_keeps_torchs_reason_when_weights_only_refuses_a_complete_file(tmp_path):
+    path = tmp_path / "pickled.pt"
+    torch.save({"kind": "tcref.FeatureSaliencyNet", "extra": Pickled()}, path)
+    with pytest.raises(ValueError) as error:
+        read_checkpoint(path)
+    message = str(error.value)
+    assert "weights_only=True" in message and "Unsupported global" in message and "Pickled" in message
+    assert "truncated" not in message and "\n" not in message and message.startswith(str(path))
+
+
+def test_read_checkpoint_says_why_a_file_is_unreadable(tmp_path):
+    message = str(pytest.raises(ValueError, read_checkpoint, not_a_checkpoint(tmp_path, "truncated")).value)
+    assert "(RuntimeError: PytorchStreamReader failed reading zip archive" in message and "truncated" in message
+
+
 def test_read_checkpoint_of_a_missing_file_and_of_a_real_one(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.pt: no such checkpoint file"):
         read_checkpoint(tmp_path / "missing.pt")
@@ -62,6 +82,10 @@ def test_check_output(tmp_path):
         check_output(tmp_path / "afile", "--out", folder=True)
     with pytest.raises(ValueError, match="afile is a file, so nothing can be written below it"):
         check_output(tmp_path / "afile" / "sub" / "net.pt", "--out")
+    unwritable = Path("/proc/1")  # a folder no one may create files in, root included
+    if unwritable.is_dir() and not os.access(unwritable, os.W_OK):
+        with pytest.raises(ValueError, match="--out /proc/1/new/bench.json: the folder /proc/1 is not writable"):
+            check_output(unwritable / "new" / "bench.json", "--out")
 
 
 def test_write_json_replaces_the_file_whole(tmp_path):
