@@ -10,8 +10,8 @@ runs them in order, prints each result and writes all of them to ``--out``
   Jacobian every iteration, timed in the same run (interleaved), and their ratio.
 - ``registration_backward``: median milliseconds of a forward + backward pass of one
   pyramid registration with respect to all features and saliency (the training cost).
-- ``training``: training triplets/s (``tcref.train.training_throughput``), full and VO loss,
-  next to the same step with the straightforward solver, and their ratio.
+- ``training``: training triplets/s (:func:`training_throughput`), full and VO loss, next to
+  the same step with the solver's ``backend="reference"``, and their ratio.
 
 The inputs are :func:`analytic_scene`, a pair that is exactly consistent under the
 warp, so the timed work is that of a converging registration.
@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from torch.utils.data import default_collate
 
 from tcref import align, camera, se3, warp
 from tcref.files import check_output, write_json
@@ -234,30 +235,48 @@ def measure_registration_backward(args):
     return rows
 
 
-def measure_training(args):
-    """Training triplets/s on the bundled data (network, three alignments, loss, backward), next to
-    the same step with :func:`straightforward_align_pyramid` as the solver (autograd through the
-    plain iteration), measured in the same run, and their ratio.
+def training_throughput(root="data_small", loss="full", triplets=4, device="cpu", iterations=(16, 12, 8, 4),
+                        backend="auto"):
+    """Training speed in triplets per second: forward, three alignments, loss, backward.
 
-    The baseline replaces ``tcref.train.align_pyramid`` for the duration of its measurement
-    (``unittest.mock.patch``), so both figures time the one training step of ``tcref.train``.
+    Times one accumulated optimizer step (``tcref.train_step.train_step``) of ``triplets``
+    triplets (micro-batches of 1) of the default network on the first training triplets,
+    after one warm-up triplet, with the solver ``backend`` (``tcref.align.align``).
     """
-    from unittest import mock
+    from tcref.data import TripletDataset
+    from tcref.net import FeatureSaliencyNet
+    from tcref.train import LAMBDA, LR, to_device
+    from tcref.train_step import train_step
 
-    from tcref import train
+    dataset = TripletDataset(root, "train")
+    torch.manual_seed(0)
+    net = FeatureSaliencyNet().to(device).train()
+    optimizer = torch.optim.Adam(net.parameters(), lr=LR)
+    batches = [to_device(default_collate([dataset[i % len(dataset)]]), device) for i in range(triplets + 1)]
+    synchronize = torch.cuda.synchronize if torch.device(device).type == "cuda" else lambda: None
+    train_step(net, optimizer, batches[:1], loss, LAMBDA, iterations, backend=backend)
+    synchronize()
+    start = time.perf_counter()
+    train_step(net, optimizer, batches[1:], loss, LAMBDA, iterations, backend=backend)
+    synchronize()
+    return triplets / (time.perf_counter() - start)
 
+
+def measure_training(args):
+    """Training triplets/s on the bundled data (network, three alignments, loss, backward) with the
+    solver's default backend, next to the same step with ``backend="reference"`` (autograd through
+    the plain iteration), measured in the same run, and their ratio (:func:`training_throughput`)."""
     rows = []
     for threads in args.threads:
         torch.set_num_threads(threads)
         for loss in ("full", "vo"):
-            rate = train.training_throughput(loss=loss)
-            with mock.patch.object(train, "align_pyramid", straightforward_align_pyramid):
-                rate_plain = train.training_throughput(loss=loss)
+            rate = training_throughput(loss=loss)
+            rate_plain = training_throughput(loss=loss, backend="reference")
             rows.append(dict(threads=threads, loss=loss, triplets_per_second=round(rate, 3),
-                             straightforward_triplets_per_second=round(rate_plain, 3),
+                             reference_triplets_per_second=round(rate_plain, 3),
                              speedup=round(rate / rate_plain, 2)))
             print(f"training      threads={threads} loss={loss:4s}: {rate:6.2f} triplets/s "
-                  f"(straightforward {rate_plain:6.2f}, {rate / rate_plain:.1f}x)", flush=True)
+                  f"(reference {rate_plain:6.2f}, {rate / rate_plain:.1f}x)", flush=True)
     return rows
 
 

@@ -1,69 +1,47 @@
-r"""Training the feature + saliency network with the paper's schedule (``python -m tcref train``).
+r"""The training loop and its command line, ``python -m tcref train``: the paper's schedule.
 
-Each training triplet :math:`\{r_0, r_1, q\}` is aligned three times with
-``tcref.align.align_pyramid`` (q→r0, q→r1, r1→r0; identity initialisation; 16, 12,
-8, 4 iterations coarse to fine), and the loss of Eq. (final-loss)
-(``tcref.losses.total_loss``) is back-propagated through the unrolled solver into
-the network. Only the references' relative pose ``T_r0_r1`` is read (visual
-odometry); the ground-truth query poses of a triplet are never touched.
+Every optimizer step is one ``tcref.train_step.optimizer_step`` over the micro-batches of
+the triplet stream; what it back-propagates is the ``--loss``'s (:data:`PHASES`): Eq.
+(final-loss) of ``tcref.train_objective`` (``full``: Ours; ``vo``: Ours (VO)), or the warm
+start's regression onto hand-made features (``warmstart``, ``tcref.warmstart``, phase 0).
 
 **The schedule** (paper §4), kept in kind and shortened in length:
 
-- Adam; an *initialisation* epoch with learning rate 1e-4 and :math:`\lambda = 10`,
-  then learning rate 1e-5 and :math:`\lambda = 1`;
+- Adam; an *initialisation* epoch with learning rate 1e-4 and :math:`\lambda = 10`, then
+  learning rate 1e-5 and :math:`\lambda = 1` (:func:`schedule`); ``--lr`` and ``--lam`` give
+  the two phases' values (``--lr 1e-4,1e-5 --lam 10,1``, the default), or one value for
+  every step (``--lr 1e-4 --lam 10``); the warm start has one learning rate, 1e-3, and no λ;
 - gradient accumulation to an effective mini-batch of 16 triplets
-  (``micro_batch × accumulation × processes = 16``);
+  (``micro_batch × accumulation × processes = 16``); the warm start steps once per micro-batch;
 - an **epoch** is ``--epoch-triplets`` triplets (default: every training triplet once),
   i.e. ``ceil(epoch_triplets / 16)`` optimizer steps; the data stream is the
   concatenation of seeded shuffled passes over the triplets (a ``DistributedSampler``
   with ``set_epoch(pass)``), so the schedule's epoch need not be a data pass;
-- ``--loss vo`` ("Ours (VO)") drops the two consistency terms and keeps
-  :math:`\lambda \sum_k L_a` (Adam is invariant to the constant factor).
 - ``--init CHECKPOINT`` starts from a trained network's weights with a fresh optimizer
-  (fine-tuning, e.g. Ours from Ours (VO)) instead of random ones, and
+  (fine-tuning, e.g. Ours from the warm start) instead of random ones, and
   ``--epoch-triplets 0`` leaves out the initialisation epoch.
 
-**Gradient clipping (a deviation).** The gradient of a step is rescaled to norm at most
-``MAX_GRAD_NORM``. The paper does not mention it, but through 40 unrolled Gauss-Newton
-iterations one triplet whose alignment diverges gives a gradient 100× the others (measured
-on data_small: norms from 5e4 to 1.2e7 in the first steps); unclipped, it inflates Adam's
-second-moment estimate, whose memory is ~1000 steps, and training stalls (no progress over
-the first 80 steps of Ours (VO)). Adam is invariant to the scale of the gradient, so the
-value of the bound only matters relative to the norms of typical steps.
+**Recipes.** Each checkpoint records its run's settings and the chain of runs its weights
+came from (``tcref.train_recipe``); ``--recipe CHECKPOINT`` reruns that chain.
 
-**Per-triplet unit gradients (``--triplet-weight unit``, an option).** Under that clip the
-direction of a step is, in effect, the gradient of its one worst triplet: the norms of single
-steps' gradients span five orders of magnitude (part 2 of the previous bundle's Ours, with
-the mean loss: median 1.8e3, largest 1.1e8), because a triplet whose alignment is close to
-diverging has an ill-conditioned solver Jacobian. ``unit`` computes each triplet's gradient
-at the network's outputs (every level's features and saliency of its images), divides it by
-its norm and only then back-propagates through the network (:func:`backward_unit_triplets`),
-so that every triplet of a step has one vote. The default, ``loss``, is the paper's gradient
-of the mean loss. On the validation town (all 240 pairs; ``data_small/models/README.md``),
-100 steps from Ours' part 1 (22.9% within 0.25 m) gave 27.1% with ``unit`` against 22.9%
-with ``loss`` at lr 1e-4 and :math:`\lambda = 10`, and 25.4% against 25.0% after the paper's
-drop: the bundled Ours and Ours (VO) use ``unit`` in part 2.
-
-**Robustness.** A step whose loss or gradient is non-finite on any process is skipped
-and counted: no optimizer update, and the BatchNorm running statistics of the step
-are restored, so a bad batch never changes the model. Checkpoints are written
-atomically (``tcref.files.write_atomically``) every ``--checkpoint-every`` steps and at
-the end; ``--resume`` continues from the last one and gives the parameters an
-uninterrupted run would have had (same data order, same optimizer state); ``--resume
---steps N`` of a run stopped at step ``N`` finishes it there. A finished
-checkpoint keeps only the network (no optimizer state), to stay small.
+**Checkpoints** are written atomically (``tcref.files.write_atomically``) every
+``--checkpoint-every`` steps and at the end; ``--resume`` continues from the last one and
+gives the parameters an uninterrupted run would have had (same data order, same optimizer
+state); ``--resume --steps N`` of a run stopped at step ``N`` finishes it there. A
+finished checkpoint keeps only the network (no optimizer state), to stay small.
 
 **Processes.** Under ``torchrun --nproc_per_node N -m tcref train`` the network is
-wrapped in ``DistributedDataParallel`` (gloo on CPU, nccl on CUDA), each process takes
-its share of every mini-batch, and gradients are averaged once per optimizer step.
+wrapped in ``DistributedDataParallel`` (gloo on CPU, nccl on CUDA), and each process takes
+its share of every mini-batch (``tcref.train_step``).
 """
 
-import contextlib
 import csv
 import math
 import os
 import time
+from functools import partial
 from pathlib import Path
+from typing import Callable, NamedTuple
 
 import torch
 import torch.distributed as dist
@@ -72,173 +50,46 @@ from torch.utils.data import DistributedSampler, default_collate
 from tqdm import tqdm
 
 from tcref import warmstart
-from tcref.align import align_pyramid
 from tcref.files import check_output, read_checkpoint, write_atomically
-from tcref.losses import total_loss
 from tcref.net import CHECKPOINT_KIND, SMALL_WIDTHS, FeatureSaliencyNet
+from tcref.train_objective import ITERATIONS, backward_triplets
+from tcref.train_recipe import chain, differences, read_training, run_chain
+from tcref.train_step import optimizer_step
 
-ITERATIONS = (16, 12, 8, 4)  # Gauss-Newton iterations per level, coarsest (3) first
 EFFECTIVE_BATCH = 16  # triplets per optimizer step (paper: gradient accumulation)
 LR_INIT, LAMBDA_INIT = 1e-4, 10.0  # the first ("initialisation") epoch
 LR, LAMBDA = 1e-5, 1.0  # afterwards
-MAX_GRAD_NORM = 1.0  # gradients are rescaled to at most this norm (not in the paper; module docstring)
 LOG_FIELDS = ["step", "epoch", "lr", "lam", "total", "consistency_r0", "consistency_r1", "accuracy",
               "final_consistency", "final_accuracy", "grad_norm", "skipped_steps", "elapsed_s",
               "val_success@0.25", "val_median_t_m", "val_auc@1m"]  # val_*: on --val-data, every --val-every steps
 
 
-def schedule(step, steps_per_epoch, loss="full"):
-    """``(lr, lam)`` of optimizer step ``step`` (0-based): the initialisation epoch, then the rest.
-
-    The warm start (``loss="warmstart"``, phase 0) has one learning rate, ``tcref.warmstart.LR``.
-    """
-    if loss == "warmstart":
-        return warmstart.LR, 0.0
-    return (LR_INIT, LAMBDA_INIT) if step < steps_per_epoch else (LR, LAMBDA)
-
-
-def triplet_frames(loss="full"):
-    """The frames of a triplet that ``loss`` reads: ``r0, r1, q``, or the references alone for ``"vo"``."""
-    return ["r0", "r1", "q"] if loss == "full" else ["r0", "r1"]
+class Phase(NamedTuple):
+    """What a ``--loss`` trains; the loop is the same for each."""
+    lr: tuple  # default --lr: the initialisation epoch's, then the later one (one value: every step)
+    lam: tuple  # default --lam, likewise; None: the loss has no lambda
+    accumulate: bool  # True: EFFECTIVE_BATCH triplets per step; False: one step per micro-batch
+    triplet_weights: tuple  # the --triplet-weight values it takes
+    backward: Callable  # (lam, iterations, triplet_weight) -> the backward of tcref.train_step.optimizer_step
 
 
-def triplet_images(batch, loss="full"):
-    """The images the network sees for ``loss``: ``(F B, 3, H, W)``, frame by frame (:func:`triplet_frames`)."""
-    return torch.cat([batch[f]["rgb"] for f in triplet_frames(loss)])
+def _triplet_phase(loss):
+    return Phase((LR_INIT, LR), (LAMBDA_INIT, LAMBDA), True, ("loss", "unit"),
+                 lambda lam, iterations, weight: partial(backward_triplets, loss=loss, lam=lam,
+                                                         iterations=iterations, triplet_weight=weight))
 
 
-def align_triplet(net, batch, loss="full", iterations=ITERATIONS, outputs=None):
-    """The network on the triplet's images, then the three alignments of Eq. (final-loss).
-
-    Args:
-        net: ``FeatureSaliencyNet`` (or a DDP wrapper of one).
-        batch: collated ``tcref.data.TripletDataset`` items; reads ``r0``, ``r1``
-            (``rgb``, ``depth``, ``K``) and ``q`` (``rgb``, ``K``) only.
-        loss: ``"full"`` (Ours) or ``"vo"`` (Ours (VO): the references alone, no query).
-        outputs: the network's ``(features, saliency)`` on :func:`triplet_images`, if already
-            computed (then ``net`` is not called).
-
-    Returns:
-        iterates of ``T_q_r0``, of ``T_q_r1`` (both ``None`` for ``"vo"``) and of
-        ``T_r1_r0``: lists of ``(B, 4, 4)``, coarsest level first.
-    """
-    frames = triplet_frames(loss)
-    B = batch["r0"]["rgb"].shape[0]
-    features, saliency = net(triplet_images(batch, loss)) if outputs is None else outputs  # one BatchNorm batch
-    # One split per level, not a slice per frame: the backward of a split writes the frames' gradients into
-    # one tensor, where each slice's would fill a whole zero tensor of its own (measured: 66 -> 40 ms for the
-    # gather's forward and backward at level 0, 12 images).
-    features, saliency = ([x.split(B) for x in xs] for xs in (features, saliency))
-    F = {f: [x[i] for x in features] for i, f in enumerate(frames)}
-    S = {f: [x[i] for x in saliency] for i, f in enumerate(frames)}
-
-    def align(refs, queries):  # -> iterates of T_query_ref for each (ref, query), one batched call
-        def stack(frames, x):  # the frames' levels side by side in the batch
-            return [torch.cat(levels) for levels in zip(*(x[f] for f in frames))]
-
-        def data(frames, key):
-            return torch.cat([batch[f][key] for f in frames])
-
-        iterates = align_pyramid(stack(refs, F), stack(refs, S), data(refs, "depth"), data(refs, "K"),
-                                 stack(queries, F), stack(queries, S), data(queries, "K"), iterations=iterations)
-        return [[T[i * B:(i + 1) * B] for T in iterates] for i in range(len(refs))]
-
-    if loss == "vo":
-        return None, None, align(["r0"], ["r1"])[0]
-    # q -> r0, q -> r1 and r1 -> r0 as one registration of batch 3B: the same numbers, a third of the calls
-    return tuple(align(["r0", "r1", "r0"], ["q", "q", "r1"]))
+PHASES = {"full": _triplet_phase("full"), "vo": _triplet_phase("vo"),
+          "warmstart": Phase((warmstart.LR,), None, False, ("loss",), lambda lam, iterations, weight:
+                             warmstart.backward_images)}  # --loss -> Phase
 
 
-def triplet_losses(net, batch, loss="full", lam=1.0, iterations=ITERATIONS):
-    """Eq. (final-loss) of a batch of triplets (:func:`align_triplet`, then ``total_loss``).
-
-    Only ``T_r0_r1`` is read of the triplet's poses. Returns the dict of
-    ``tcref.losses.total_loss``, entries ``(B,)``. With ``loss="warmstart"`` it is the
-    regression of ``tcref.warmstart`` on the three images instead (no alignment, no pose):
-    ``{"total": (B,)}``, the mean over each triplet's images.
-    """
-    if loss == "warmstart":
-        rgb = triplet_images(batch)  # (3B, 3, H, W): r0, r1 and q
-        B = batch["r0"]["rgb"].shape[0]
-        targets = warmstart.warmstart_targets(rgb)
-        return {"total": warmstart.warmstart_loss(*net(rgb), targets).view(3, B).mean(0)}
-    return total_loss(batch["T_r0_r1"], *align_triplet(net, batch, loss, iterations), lam=lam)
-
-
-def backward_unit_triplets(model, batch, loss, lam, iterations, scale):
-    r"""Back-propagate ``scale`` times the sum over the batch's triplets of each triplet's *unit* gradient.
-
-    The gradient of Eq. (final-loss) at the network's outputs (every level's features and
-    saliency of the triplet's images) is computed first; each triplet's part is divided by
-    its norm, :math:`\bar o_i / \lVert \bar o_i \rVert`, and only then sent through the
-    network. One triplet, one vote (``--triplet-weight unit``; module docstring).
-
-    Returns:
-        the dict of ``tcref.losses.total_loss``, entries ``(B,)``.
-    """
-    outputs = model(triplet_images(batch, loss))
-    leaves = [[x.detach().requires_grad_(True) for x in xs] for xs in outputs]
-    out = total_loss(batch["T_r0_r1"], *align_triplet(None, batch, loss, iterations, leaves), lam=lam)
-    out["total"].sum().backward()  # into the leaves only
-    B = len(out["total"])
-    grads = [x.grad for xs in leaves for x in xs]  # (F B, ., h, w) each, frame-major rows
-    norm = torch.stack([g.reshape(-1, B, g[0].numel()).square().sum((0, 2)) for g in grads]).sum(0).sqrt()  # (B,)
-    weight = torch.where(norm > 0, scale / norm, 0.0).repeat(len(grads[0]) // B)  # (F B,); NaN stays NaN
-    torch.autograd.backward([x for xs in outputs for x in xs],
-                            [g * weight.reshape(-1, 1, 1, 1) for g in grads])
-    return out
-
-
-def train_step(model, optimizer, micro_batches, loss="full", lam=1.0, iterations=ITERATIONS,
-               triplet_weight="loss"):
-    """One optimizer step over the micro-batches (gradient accumulation), or a skipped one.
-
-    The loss is the mean over every triplet of the step (across processes under DDP);
-    with ``triplet_weight="unit"`` the step's gradient is instead the mean of the triplets'
-    unit gradients at the network's outputs (:func:`backward_unit_triplets`).
-    If any loss or gradient is non-finite on any process, the step is skipped: no
-    update, and the BatchNorm running statistics are restored. Under DDP the running
-    statistics of the processes are averaged after each step, so replicas stay equal.
-
-    Returns:
-        dict: ``skipped`` (bool), ``grad_norm`` (before clipping to ``MAX_GRAD_NORM``),
-        and the mean of each loss term.
-    """
-    distributed = isinstance(model, DistributedDataParallel)
-    net = model.module if distributed else model
-    buffers = {name: b.clone() for name, b in net.named_buffers()}
-    sums = {}
-    for i, batch in enumerate(micro_batches):
-        sync = not distributed or i == len(micro_batches) - 1  # DDP all-reduces on the last one
-        with contextlib.nullcontext() if sync else model.no_sync():
-            triplets = len(micro_batches) * len(batch["T_r0_r1"])
-            if triplet_weight == "unit":
-                out = backward_unit_triplets(model, batch, loss, lam, iterations, 1.0 / triplets)
-            else:
-                out = triplet_losses(model, batch, loss, lam, iterations)
-                (out["total"].sum() / triplets).backward()
-        for key, value in out.items():
-            sums[key] = sums.get(key, 0.0) + value.detach().mean().item() / len(micro_batches)
-    params = [p for p in net.parameters() if p.requires_grad]
-    grad_norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in params if p.grad is not None]))
-    stats = torch.tensor([grad_norm.item()] + list(sums.values()), dtype=torch.float64)
-    if distributed:  # average the logged terms; a non-finite value anywhere gives NaN everywhere
-        dist.all_reduce(stats)
-        stats /= dist.get_world_size()
-    skipped = not bool(torch.isfinite(stats).all())
-    if not skipped:
-        torch.nn.utils.clip_grad_norm_(params, MAX_GRAD_NORM)
-    with torch.no_grad():
-        for name, b in net.named_buffers():
-            if skipped:
-                b.copy_(buffers[name])
-            elif distributed and b.is_floating_point():  # BatchNorm statistics: the mean of the replicas'
-                dist.all_reduce(b)
-                b /= dist.get_world_size()
-    if not skipped:
-        optimizer.step()
-    optimizer.zero_grad(set_to_none=True)
-    return {"skipped": skipped, "grad_norm": stats[0].item(), **dict(zip(sums, stats[1:].tolist()))}
+def schedule(step, steps_per_epoch, lr=(LR_INIT, LR), lam=(LAMBDA_INIT, LAMBDA)):
+    """``(lr, lam)`` of optimizer step ``step`` (0-based): the phases' first values during the
+    initialisation epoch (its first ``steps_per_epoch`` steps), their last afterwards;
+    a phase of one value holds for every step, and ``lam=None`` (no λ) gives ``None``."""
+    phase = 0 if step < steps_per_epoch else -1
+    return lr[phase], None if lam is None else lam[phase]
 
 
 def stream_indices(sampler, start, count):
@@ -267,20 +118,25 @@ def configure_parser(parser):
     parser.add_argument("--data", default="data_small", help="dataset root (default: %(default)s)")
     parser.add_argument("--out", required=True, help="checkpoint to write, e.g. data_small/models/ours.pt")
     parser.add_argument("--log", help="CSV log of every term per step (default: --out with .csv)")
-    parser.add_argument("--loss", choices=["full", "vo", "warmstart"], default="full",
-                        help="full: Ours; vo: Ours (VO); warmstart: phase 0, regression onto hand-made features")
+    parser.add_argument("--recipe", metavar="CHECKPOINT", help="rerun the recipe of this checkpoint, every run of its "
+                        "chain from random weights (the earlier ones to --out's name with _part1, _part2, ...)")
+    parser.add_argument("--loss", choices=list(PHASES), help="full: Ours (default); vo: Ours (VO); "
+                        "warmstart: phase 0, regression onto hand-made features")
     parser.add_argument("--steps", type=int, help="optimizer steps in all (default: 2 epochs)")
     parser.add_argument("--epoch-triplets", type=int, help="triplets of the initialisation epoch (default: all; "
                         "0: none, every step at the later learning rate and lambda)")
+    parser.add_argument("--lr", help="Adam's learning rate: the initialisation epoch's and the later one, or one for "
+                        "every step (default: 1e-4,1e-5; warmstart: 1e-3)")
+    parser.add_argument("--lam", help="lambda of the accuracy term, likewise (default: 10,1; warmstart: none)")
     parser.add_argument("--init", metavar="CHECKPOINT", help="start from this checkpoint's weights (e.g. Ours (VO)) "
                         "with a fresh optimizer, instead of random weights")
-    parser.add_argument("--triplet-weight", choices=["loss", "unit"], default="loss",
-                        help="loss: the gradient of the mean loss (the paper); unit: the mean of each triplet's "
-                        "gradient scaled to unit norm at the network's outputs (default: %(default)s)")
-    parser.add_argument("--micro-batch", type=int, default=1, help="triplets per forward pass (default: 1)")
-    parser.add_argument("--iterations", default="16,12,8,4", help="iterations per level, coarsest first")
-    parser.add_argument("--widths", default=",".join(map(str, SMALL_WIDTHS)), help="encoder channels")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--triplet-weight", choices=["loss", "unit"],
+                        help="loss: the gradient of the mean loss (the paper, default); unit: the mean of each "
+                        "triplet's gradient scaled to unit norm at the network's outputs")
+    parser.add_argument("--micro-batch", type=int, help="triplets per forward pass (default: 1)")
+    parser.add_argument("--iterations", help="iterations per level, coarsest first (default: 16,12,8,4)")
+    parser.add_argument("--widths", help=f"encoder channels (default: {','.join(map(str, SMALL_WIDTHS))})")
+    parser.add_argument("--seed", type=int, help="of the weights and the triplet order (default: 0)")
     parser.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     parser.add_argument("--threads", type=int, help="torch CPU threads per process")
     parser.add_argument("--checkpoint-every", type=int, default=10, help="steps between checkpoints")
@@ -293,11 +149,27 @@ def configure_parser(parser):
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def parse_ints(text, name):
+def parse_list(text, name, kind=int, lengths=None):
+    """``"a,b,..."`` as a tuple of ``kind``, of one of ``lengths`` entries if given."""
     try:
-        return tuple(int(x) for x in text.split(","))
+        values = tuple(kind(x) for x in text.split(","))
     except ValueError:
-        raise ValueError(f"{name}: expected comma-separated integers, got {text!r}") from None
+        raise ValueError(f"{name}: expected comma-separated {kind.__name__}s, got {text!r}") from None
+    if lengths and len(values) not in lengths:
+        raise ValueError(f"{name}: expected {' or '.join(map(str, lengths))} values, got {text!r}")
+    return values
+
+
+def _phase_values(text, name, default, loss):
+    """``--lr`` / ``--lam``: the given phase values, or ``default``; one or two numbers, ``--lr``'s positive."""
+    if text is None:
+        return default
+    if default is None:
+        raise ValueError(f"{name}: --loss {loss} has no lambda; leave {name} out")
+    values = parse_list(text, name, float, (1, 2))
+    if not all(math.isfinite(v) and (v > 0 or (v == 0 and name == "--lam")) for v in values):
+        raise ValueError(f"{name}: expected {'non-negative' if name == '--lam' else 'positive'} numbers, got {text!r}")
+    return values
 
 
 def main(args):
@@ -318,24 +190,37 @@ def main(args):
             device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
     try:
-        return _train(args, device, rank, world, TripletDataset(args.data, "train"))
+        dataset = TripletDataset(args.data, "train")
+        if args.recipe:
+            return run_chain(args, lambda part: train_run(part, device, rank, world, dataset))
+        train_run(args, device, rank, world, dataset)
+        return 0
     finally:
         if distributed:
             dist.destroy_process_group()
 
 
-def _train(args, device, rank, world, dataset):
-    iterations, widths = parse_ints(args.iterations, "--iterations"), parse_ints(args.widths, "--widths")
-    if len(iterations) != 4:
-        raise ValueError(f"--iterations: expected 4 counts (levels 3, 2, 1, 0), got {args.iterations!r}")
+def train_run(args, device, rank, world, dataset):
+    """One run: ``args`` (``configure_parser``'s) on ``dataset``; returns whether it finished (not out of time)."""
+    loss = args.loss or "full"
+    phase = PHASES[loss]
+    iterations = parse_list(args.iterations or ",".join(map(str, ITERATIONS)), "--iterations", int, (4,))
+    widths = parse_list(args.widths, "--widths") if args.widths else SMALL_WIDTHS
+    lr_phases = _phase_values(args.lr, "--lr", phase.lr, loss)
+    lam_phases = _phase_values(args.lam, "--lam", phase.lam, loss)
+    seed = 0 if args.seed is None else args.seed
+    micro_batch = 1 if args.micro_batch is None else args.micro_batch
+    triplet_weight = args.triplet_weight or "loss"
     if (args.steps is not None and args.steps < 1) or args.checkpoint_every < 1:
         raise ValueError("--steps and --checkpoint-every: expected positive integers")
-    if args.loss == "warmstart" and args.triplet_weight != "loss":
-        raise ValueError("--triplet-weight unit: only for the alignment losses (full, vo), not warmstart")
-    per_step = args.micro_batch * world
-    effective_batch = per_step if args.loss == "warmstart" else EFFECTIVE_BATCH  # phase 0: no accumulation
-    if args.micro_batch < 1 or effective_batch % per_step:
-        raise ValueError(f"--micro-batch {args.micro_batch} × {world} processes must divide the "
+    if triplet_weight not in phase.triplet_weights:
+        raise ValueError(f"--triplet-weight {triplet_weight}: only for the alignment losses (full, vo), not {loss}")
+    if micro_batch < 1:
+        raise ValueError(f"--micro-batch: expected a positive number of triplets per forward pass, got {micro_batch}")
+    per_step = micro_batch * world
+    effective_batch = EFFECTIVE_BATCH if phase.accumulate else per_step
+    if effective_batch % per_step:
+        raise ValueError(f"--micro-batch {micro_batch} × {world} processes must divide the "
                          f"effective mini-batch of {effective_batch}")
     accumulation = effective_batch // per_step
     epoch_triplets = len(dataset) if args.epoch_triplets is None else args.epoch_triplets
@@ -343,17 +228,17 @@ def _train(args, device, rank, world, dataset):
         raise ValueError("--epoch-triplets: expected a positive count, or 0 together with --steps")
     steps_per_epoch = math.ceil(epoch_triplets / effective_batch)
     steps = args.steps or 2 * steps_per_epoch
-    recipe = {"loss": args.loss, "seed": args.seed, "epoch_triplets": epoch_triplets, "steps": steps,
+    recipe = {"loss": loss, "seed": seed, "epoch_triplets": epoch_triplets, "steps": steps,
               "steps_per_epoch": steps_per_epoch, "iterations": iterations, "effective_batch": effective_batch,
-              "micro_batch": args.micro_batch, "processes": world, "init": args.init,
-              "triplet_weight": args.triplet_weight}
+              "micro_batch": micro_batch, "processes": world, "init": args.init, "triplet_weight": triplet_weight,
+              "lr": lr_phases, "lam": lam_phases}
     log_path = Path(args.log or Path(args.out).with_suffix(".csv"))
     check_output(args.out, "--out")
     check_output(log_path, "--log")
 
-    torch.manual_seed(args.seed)
+    torch.manual_seed(seed)
     net = FeatureSaliencyNet(widths).to(device)
-    optimizer = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=LR_INIT)
+    optimizer = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=lr_phases[0])
     progress = {"step": 0, "skipped_steps": 0, "elapsed_s": 0.0}
     if args.init and not args.resume:
         start_from = FeatureSaliencyNet.load(args.init)
@@ -361,17 +246,15 @@ def _train(args, device, rank, world, dataset):
             raise ValueError(f"--init {args.init}: a network of other widths ({start_from.config}); "
                              f"expected {net.config}")
         net.load_state_dict(start_from.state_dict())
+    parts = _init_chain(args.init) if args.init and not args.resume else []
     if args.resume:
         if not Path(args.out).exists():
             raise FileNotFoundError(f"--resume: nothing to resume, {args.out} does not exist; start the run "
                                     f"without --resume (it checkpoints to --out {args.out} as it goes)")
-        checkpoint = read_checkpoint(args.out, device)
-        if checkpoint.get("kind") != CHECKPOINT_KIND or "train" not in checkpoint:
-            raise ValueError(f"{args.out}: not a tcref training checkpoint")
+        checkpoint = read_training(args.out, device)
         if checkpoint["train"]["optimizer"] is None:
             raise ValueError(f"{args.out}: that run is finished (no optimizer state kept)")
-        saved = {"triplet_weight": "loss", **checkpoint["train"]["recipe"]}  # runs from before the option
-        changed = [k for k in recipe if k != "steps" and saved.get(k) != recipe[k]]
+        changed = differences(checkpoint["train"]["recipe"], recipe)
         if changed or checkpoint["config"] != net.config:
             raise ValueError(f"{args.out}: saved with other settings ({', '.join(changed) or 'widths'})")
         net.load_state_dict(checkpoint["model"])
@@ -379,16 +262,17 @@ def _train(args, device, rank, world, dataset):
         progress = checkpoint["train"]["progress"]
         if progress["step"] > steps:
             raise ValueError(f"--steps {steps}: {args.out} is already at step {progress['step']}")
+        parts = checkpoint["train"]["parts"] if "parts" in checkpoint["train"] else _init_chain(args.init)
     model = net
     if world > 1:
         model = DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None,
-                                        broadcast_buffers=False)  # train_step averages them instead
-    sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=args.seed)
+                                        broadcast_buffers=False)  # optimizer_step averages them instead
+    sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=seed)
 
     def save(finished):
         if rank == 0:
             save_atomically({"kind": CHECKPOINT_KIND, "config": net.config, "model": net.state_dict(),
-                             "train": {"recipe": recipe, "progress": dict(progress),
+                             "train": {"recipe": recipe, "parts": parts, "progress": dict(progress),
                                        "optimizer": None if finished else optimizer.state_dict()}}, args.out)
 
     validation = None
@@ -424,13 +308,13 @@ def _train(args, device, rank, world, dataset):
         save(finished=True)
     while progress["step"] < steps:
         step = progress["step"]
-        lr, lam = schedule(step, steps_per_epoch, args.loss)
+        lr, lam = schedule(step, steps_per_epoch, lr_phases, lam_phases)
         for group in optimizer.param_groups:
             group["lr"] = lr
-        indices = stream_indices(sampler, step * accumulation * args.micro_batch, accumulation * args.micro_batch)
-        micro_batches = [to_device(default_collate([dataset[i] for i in indices[j:j + args.micro_batch]]), device)
-                         for j in range(0, len(indices), args.micro_batch)]
-        stats = train_step(model, optimizer, micro_batches, args.loss, lam, iterations, args.triplet_weight)
+        indices = stream_indices(sampler, step * accumulation * micro_batch, accumulation * micro_batch)
+        micro_batches = [to_device(default_collate([dataset[i] for i in indices[j:j + micro_batch]]), device)
+                         for j in range(0, len(indices), micro_batch)]
+        stats = optimizer_step(model, optimizer, micro_batches, phase.backward(lam, iterations, triplet_weight))
         progress["step"] += 1
         progress["skipped_steps"] += stats["skipped"]
         progress["elapsed_s"] = time.perf_counter() - start
@@ -457,32 +341,18 @@ def _train(args, device, rank, world, dataset):
             if rank == 0:
                 print(f"stopped after {args.max_minutes} min at step {progress['step']} of {steps}; "
                       f"continue with --resume")
-            return 0
+            return False
     bar.close()
     if rank == 0:
         print(f"trained {steps} steps ({progress['skipped_steps']} skipped) in "
               f"{progress['elapsed_s'] / 60:.1f} min; wrote {args.out} and {log_path}")
-    return 0
+    return True
 
 
-def training_throughput(root="data_small", loss="full", triplets=4, device="cpu", iterations=ITERATIONS):
-    """Training speed in triplets per second: forward, three alignments, loss, backward.
-
-    Times one accumulated optimizer step of ``triplets`` triplets (micro-batches of 1)
-    of the default network on the first training triplets, after one warm-up triplet.
-    For ``python -m tcref bench``.
-    """
-    from tcref.data import TripletDataset
-
-    dataset = TripletDataset(root, "train")
-    torch.manual_seed(0)
-    net = FeatureSaliencyNet().to(device).train()
-    optimizer = torch.optim.Adam(net.parameters(), lr=LR)
-    batches = [to_device(default_collate([dataset[i % len(dataset)]]), device) for i in range(triplets + 1)]
-    synchronize = torch.cuda.synchronize if torch.device(device).type == "cuda" else lambda: None
-    train_step(net, optimizer, batches[:1], loss, LAMBDA, iterations)
-    synchronize()
-    start = time.perf_counter()
-    train_step(net, optimizer, batches[1:], loss, LAMBDA, iterations)
-    synchronize()
-    return triplets / (time.perf_counter() - start)
+def _init_chain(init):
+    """The chain of runs (``tcref.train_recipe.chain``) of the ``--init`` checkpoint; ``[]`` for none or for a
+    network saved without a recipe."""
+    if init is None or not Path(init).exists():
+        return []
+    checkpoint = read_checkpoint(init)
+    return chain(checkpoint) if "train" in checkpoint else []

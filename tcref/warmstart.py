@@ -18,15 +18,23 @@ Per image and level :math:`l`, with :math:`H^l` the 3 hand-made channels:
 so the other 13 channels start constant (they cancel in every residual, and the paper's
 losses are free to use them) and the saliency starts uniform at :math:`s_0` =
 ``SALIENCY`` (a constant factor on saliency cancels in :math:`\delta = H^{-1} g`).
+
+Its training (:func:`warmstart_step`) reads only images: the ``r0``, ``r1`` and ``q`` images
+of the training triplets, in the order of the triplet stream of ``tcref.train`` (no pose, no
+depth, no alignment), one Adam step of learning rate ``LR`` per micro-batch, through the
+same :func:`tcref.train_step.optimizer_step` (clipped, a non-finite step skipped) as the
+paper's losses.
 """
 
 import torch
 
 from tcref import baselines, handcrafted
+from tcref.train_step import optimizer_step
 
 SALIENCY = 0.9  # the uniform saliency the warm start regresses to
 OTHER_CHANNELS = 0.5  # the value of the feature channels beyond the hand-made ones
 LR = 1e-3  # Adam's learning rate of the warm start
+FRAMES = ("r0", "r1", "q")  # the images of a triplet it regresses
 # The warm start steps once per micro-batch (no accumulation to 16 triplets): a regression
 # wants many small steps. Measured: 64 steps of 16 triplets (22 CPU-minutes) learned only the
 # targets' means (RMS error 0.29 at level 0, the targets' own spread 0.28).
@@ -54,3 +62,26 @@ def warmstart_loss(features, saliency, targets):
         total = total + ((F[:, :k] - target) ** 2).mean((1, 2, 3)) \
             + ((F[:, k:] - OTHER_CHANNELS) ** 2).mean((1, 2, 3)) + ((S - SALIENCY) ** 2).mean((1, 2, 3))
     return total  # (B,)
+
+
+def backward_images(model, batch, triplets):
+    """Back-propagate the regression of a batch of triplets' images, summed and divided by ``triplets``.
+
+    A triplet's loss is the mean of :func:`warmstart_loss` over its images ``r0, r1, q``.
+    The ``backward`` of :func:`tcref.train_step.optimizer_step`; returns ``{"total": (B,)}``.
+    """
+    rgb = torch.cat([batch[f]["rgb"] for f in FRAMES])  # (3B, 3, H, W), frame by frame
+    B = batch["r0"]["rgb"].shape[0]
+    targets = warmstart_targets(rgb)
+    out = {"total": warmstart_loss(*model(rgb), targets).view(len(FRAMES), B).mean(0)}  # (B,)
+    (out["total"].sum() / triplets).backward()
+    return out
+
+
+def warmstart_step(model, optimizer, micro_batches):
+    """One optimizer step of the warm start over the micro-batches' images (:func:`backward_images`).
+
+    Returns:
+        dict: ``skipped``, ``grad_norm`` and ``total``, the mean loss (``tcref.train_step.optimizer_step``).
+    """
+    return optimizer_step(model, optimizer, micro_batches, backward_images)
