@@ -40,7 +40,10 @@ def upgrade(recipe):
     """A recipe as this version writes it: ``triplet_weight`` (``"loss"``) and ``lr``/``lam`` filled in
     for runs from before those were recorded (the fixed schedule of their loss)."""
     lr, lam = OLD_SCHEDULES.get(recipe.get("loss"), (None, None))
-    return {"triplet_weight": "loss", "lr": lr, "lam": lam, **recipe}
+    recipe = dict(recipe)
+    for key, value in (("triplet_weight", "loss"), ("lr", lr), ("lam", lam)):
+        recipe.setdefault(key, value)
+    return recipe
 
 
 def differences(saved, recipe, ignore=("steps",)):
