@@ -88,6 +88,9 @@ def schedule(step, steps_per_epoch, lr=(LR_INIT, LR), lam=(LAMBDA_INIT, LAMBDA))
     """``(lr, lam)`` of optimizer step ``step`` (0-based): the phases' first values during the
     initialisation epoch (its first ``steps_per_epoch`` steps), their last afterwards;
     a phase of one value holds for every step, and ``lam=None`` (no λ) gives ``None``."""
+    for name, values in (("lr", lr), ("lam", lam or ())):
+        if isinstance(values, str) or not all(isinstance(v, (int, float)) for v in values):
+            raise ValueError(f"{name}: expected the phases' values, a tuple of numbers, got {values!r}")
     phase = 0 if step < steps_per_epoch else -1
     return lr[phase], None if lam is None else lam[phase]
 

@@ -76,6 +76,8 @@ def test_schedule_is_the_papers():
     assert train.schedule(5, 5) == (1e-5, 1.0)
     assert train.schedule(9, 5, (1e-4,), (10.0,)) == (1e-4, 10.0)  # one value: every step
     assert train.schedule(9, 5, (1e-3,), None) == (1e-3, None)  # no lambda (the warm start)
+    with pytest.raises(ValueError, match="lr: expected the phases' values"):
+        train.schedule(0, 0, "warmstart")  # the warm start's rate is tcref.warmstart.LR, not a schedule's
 
 
 def parse_options(tmp_path, *options):

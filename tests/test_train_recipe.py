@@ -57,7 +57,7 @@ def test_a_chain_recorded_before_chains_is_incomplete(tmp_path, capsys):
     torch.save(old, tmp_path / "old.pt")
     assert main(["train", "--recipe", str(tmp_path / "old.pt"), "--out", str(tmp_path / "new.pt")]) == 2
     error = capsys.readouterr().err
-    assert "its chain is incomplete: its first run started from 'ours_part1.pt'" in error
+    assert "its chain is incomplete: its first run started from 'ours_part1.pt (python -m tcref train" in error
     assert upgrade(old["train"]["recipe"])["lr"] == (1e-4, 1e-5) and not (tmp_path / "new.pt").exists()
 
 
