@@ -3,6 +3,8 @@ and what was expected, exit status 2, before any work; evaluate and demo print t
 settings."""
 
 import json
+import os
+from pathlib import Path
 
 import pytest
 
@@ -65,8 +67,12 @@ def test_file_and_folder_arguments_of_every_command(tmp_path, capsys):
         (["make-data", "--out", str(afile)], ["--out", afile, "folder"]),
         (["make-data", "--out", str(afile / "town")], ["--out", afile, "is a file"]),
     ]
+    unwritable = Path("/proc/1")  # a folder no one may create files in, root included
+    if unwritable.is_dir() and not os.access(unwritable, os.W_OK):
+        cases += [(["bench", "--out", str(unwritable / "bench.json")], ["--out", unwritable, "not writable"]),
+                  (["train", "--data", DATA, "--out", str(unwritable / "n.pt")], ["--out", unwritable, "not writable"])]
     for argv, names in cases:
-        assert cli.main(argv) == 2, argv
+        assert cli.main(argv) == 2, argv  # at once: before any measurement or training step
         one_line_error(capsys, *names)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "folder"] and not any(folder.iterdir())
 

@@ -6,7 +6,7 @@ against the rest (positive = gradient descent lowers the saliency there).
 Run from the repository root: python data_small/models/validation/saliency_gradient.py CHECKPOINT [TRIPLETS]"""
 import sys, torch
 from torch.utils.data import default_collate
-from tcref import train
+from tcref import train_objective
 from tcref.data import TripletDataset
 from tcref.evaluate import evenly_spaced
 from tcref.net import FeatureSaliencyNet
@@ -24,7 +24,7 @@ class Keep(torch.nn.Module):
         for t in S: t.retain_grad()
         kept["S"] = S
         return F, S
-out = train.triplet_losses(Keep(net), batch, "full", 1.0)
+out = train_objective.triplet_losses(Keep(net), batch, "full", 1.0)
 out["total"].sum().backward()
 B = len(ids)
 labels = batch["r0"]["labels"]  # (B, H, W)
