@@ -128,9 +128,10 @@ def configure_parser(parser):
     parser.add_argument("--steps", type=int, help="optimizer steps in all (default: 2 epochs)")
     parser.add_argument("--epoch-triplets", type=int, help="triplets of the initialisation epoch (default: all; "
                         "0: none, every step at the later learning rate and lambda)")
-    parser.add_argument("--lr", help="Adam's learning rate: the initialisation epoch's and the later one, or one for "
-                        "every step (default: 1e-4,1e-5; warmstart: 1e-3)")
-    parser.add_argument("--lam", help="lambda of the accuracy term, likewise (default: 10,1; warmstart: none)")
+    parser.add_argument("--lr", metavar="LR[,LR_LATER]", help="Adam's learning rate: the initialisation epoch's "
+                        "and the later one, or one for every step (default: 1e-4,1e-5; warmstart: 1e-3)")
+    parser.add_argument("--lam", metavar="LAM[,LAM_LATER]", help="lambda of the accuracy term, likewise "
+                        "(default: 10,1; warmstart: none)")
     parser.add_argument("--init", metavar="CHECKPOINT", help="start from this checkpoint's weights (e.g. Ours (VO)) "
                         "with a fresh optimizer, instead of random weights")
     parser.add_argument("--triplet-weight", choices=["loss", "unit"],

@@ -4,7 +4,10 @@ A checkpoint of ``python -m tcref train`` holds, under ``train``:
 
 - ``recipe``: the settings of its run (``loss``, ``seed``, ``epoch_triplets``, ``steps``,
   ``steps_per_epoch``, ``iterations``, ``effective_batch``, ``micro_batch``, ``processes``,
-  ``triplet_weight``, ``lr`` and ``lam``: the values of the schedule's phases, as used, and
+  ``triplet_weight``, ``lr`` and ``lam``: the values of the schedule's two phases, the
+  initialisation epoch's and the later one's, or one value for every step, defaults filled in
+  (with ``steps_per_epoch`` they give the value of every step; ``lam`` is ``None`` for the
+  warm start, which has none), and
   ``init``: the file its weights started from, as given, or ``None`` for random weights);
 - ``parts``: the recipes of the runs before it, oldest first: the first from random weights,
   each next one, and this run, from the weights of the one before (``--init``).
@@ -73,7 +76,7 @@ def part_paths(out, count):
 
 
 def part_arguments(args, recipe, widths, init, out, log):
-    """``args`` with the settings of ``recipe`` (and ``widths``), starting from ``init``, writing ``out`` and ``log``."""
+    """``args`` with the settings of ``recipe`` and ``widths``, starting from ``init``, writing ``out`` and ``log``."""
     part = copy.copy(args)
     for key, name in SETTINGS.items():
         setattr(part, name, recipe[key])
@@ -111,9 +114,10 @@ def run_chain(args, train_run):
         log = args.log if path == paths[-1] else None
         part = part_arguments(args, recipe, checkpoint["config"]["widths"], init, path, log)
         if args.resume and path.exists():
-            saved = read_training(path)["train"]
-            if saved["optimizer"] is None:  # finished: keep it if it is this run
-                changed = differences(saved["recipe"], {**recipe, "init": init}, ignore=("processes",))
+            saved = read_training(path)
+            if saved["train"]["optimizer"] is None:  # finished: keep it if it is this run
+                changed = differences(saved["train"]["recipe"], {**recipe, "init": init}, ignore=("processes",))
+                changed += ["widths"] if saved["config"] != checkpoint["config"] else []
                 if changed:
                     raise ValueError(f"{path}: saved with other settings ({', '.join(changed)}) than run {i + 1} "
                                      f"of --recipe {args.recipe}; remove it or choose another --out")
@@ -121,6 +125,6 @@ def run_chain(args, train_run):
         part.resume = args.resume and path.exists()
         if args.max_minutes is not None:
             part.max_minutes = args.max_minutes - (time.perf_counter() - start) / 60
-        if not train_run(part):
-            return 0
+        if not train_run(part):  # out of time: --resume goes on from here
+            break
     return 0
