@@ -262,6 +262,3 @@ def test_resume_with_the_steps_done_finishes_the_run_there(tmp_path):
         assert torch.equal(value, finished["model"][key]), key
     with pytest.raises(ValueError, match="finished"):
         run_main(tmp_path, dataset, "--resume", "--steps", "1")  # no optimizer state kept
-
-
-
