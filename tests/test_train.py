@@ -115,7 +115,6 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_parameters(tmp_pat
                                                uninterrupted["model"]["saliency_heads.0.bias"])
 
 
-
 def test_init_starts_from_a_checkpoint_and_epoch_zero_skips_the_initialisation_epoch(tmp_path):
     dataset = PlaneTriplets(24)
     (tmp_path / "a").mkdir()
