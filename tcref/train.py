@@ -61,7 +61,8 @@ LR_INIT, LAMBDA_INIT = 1e-4, 10.0  # the first ("initialisation") epoch
 LR, LAMBDA = 1e-5, 1.0  # afterwards
 LOG_FIELDS = ["step", "epoch", "lr", "lam", "total", "consistency_r0", "consistency_r1", "accuracy",
               "final_consistency", "final_accuracy", "grad_norm", "skipped_steps", "elapsed_s",
-              "val_success@0.25", "val_median_t_m", "val_auc@1m"]  # val_*: on --val-data, every --val-every steps
+              "val_success@0.25", "val_median_t_m", "val_auc@1m",
+              "val_ceiling@0.25"]  # val_*: on --val-data, every --val-every steps (ceiling: started at the truth)
 
 
 class Phase(NamedTuple):
@@ -292,7 +293,7 @@ def train_run(args, device, rank, world, dataset):
         def validation():
             scores = network_accuracy(net, val_pairs, val_ids)
             return {"val_success@0.25": scores["success@0.25"], "val_median_t_m": scores["median_t_m"],
-                    "val_auc@1m": scores["auc@1m"]}
+                    "val_auc@1m": scores["auc@1m"], "val_ceiling@0.25": scores["ceiling@0.25"]}
 
     log_rows = []
     if rank == 0:

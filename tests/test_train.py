@@ -250,6 +250,8 @@ def test_periodic_validation_is_logged(tmp_path):
     assert filled == ["1", "2"]  # after steps 2 and 3 (0-based step 1; the last)
     assert all(0 <= float(row["val_success@0.25"]) <= 1 and float(row["val_median_t_m"]) > 0
                for row in log if row["step"] in filled)
+    # the ceiling: the same pairs started at the truth keep at least as many within 0.25 m (bundled pairs)
+    assert all(float(row["val_ceiling@0.25"]) >= float(row["val_success@0.25"]) for row in log if row["step"] in filled)
 
 
 def test_resume_with_the_steps_done_finishes_the_run_there(tmp_path):
