@@ -31,14 +31,10 @@ Linearising the left side at :math:`\delta = 0`,
 .. math::
     \delta = H^{-1} g, \qquad H = \sum_u w_u J_u^\top J_u, \qquad g = \sum_u w_u J_u^\top r_u .
 
-:math:`J_u` depends only on the reference, so everything but the weights is computed
-once per level: the two factors of :math:`J_u = \nabla F_r(u)\, J_{\text{pixel}}(p_u)` and
-:math:`G_u J_{\text{pixel}}(p_u)` with the 2×2 :math:`G_u = \nabla F_r(u)^\top \nabla F_r(u)`,
-so that :math:`J_u^\top J_u = J_{\text{pixel}}^\top G_u J_{\text{pixel}}`. An iteration is then
-one warp, one sample (features and saliency together),
-:math:`H = \sum_u w_u J_{\text{pixel}}^\top (G J_{\text{pixel}})_u`,
-:math:`g = \sum_u J_{\text{pixel}}^\top (\nabla F_r^\top w_u r_u)` and a 6×6 solve; only the
-sample and one product see the :math:`C` channels.
+:math:`J_u` depends only on the reference, so it and the blocks :math:`J_u^\top J_u`
+``(6, 6)`` are computed once per level; an iteration is one warp, one sample (features and
+saliency together), the weights, :math:`H = \sum_u w_u J_u^\top J_u`, :math:`g = \sum_u w_u
+J_u^\top r_u` and a 6×6 solve (:func:`reference_iterations`, the plain iteration).
 
 **The update.** The relation found says that the point :math:`x = \exp(\delta) p_u` of
 the reference looks like :math:`T p_u = T \exp(\delta)^{-1} x` in the query, for every
@@ -71,20 +67,23 @@ changes a well-conditioned step by about :math:`10^{-6}\,\mathrm{cond}(H)` of it
 empty system (all weights zero, textureless, no valid depth: :math:`H = 0`, hence
 :math:`g = 0`) gives :math:`\delta = 0`; a rank-deficient one gives the minimum-norm
 step, which moves only the observable directions; a non-finite one gives
-:math:`\delta = 0`. The pose never becomes NaN or Inf (see :func:`solve`). And a step
+:math:`\delta = 0`. The pose never becomes NaN or Inf (see ``tcref.solver.solve``). And a step
 that would move the reference pixels by more than a quarter of the image size (RMS) is
-shortened to that (:func:`limit_step`): a linearisation is never valid that far, and a
+shortened to that (``tcref.solver.limit_step``): a linearisation is never valid that far, and a
 nearly textureless system (early in training) would otherwise throw the pose
 kilometres away in one step. For a step of a well-posed system it never binds.
 
-**Where the code is.** This module holds the public API, the pyramids and the checks;
-the arithmetic of a level and of one iteration is in ``tcref.gauss_newton`` as tensor
-operations (differentiated by autograd), and ``tcref.unrolled`` runs a level's unrolled
-iterations with an analytic backward pass (one ``torch.autograd.Function``), the same
-gradients as autograd through the tensor form. On the CPU both directions run as the
-compiled loops of ``tcref.kernels`` (numba), a few passes over the pixels per iteration
-instead of forty tensor operations. ``tcref.bench.straightforward_align`` is the plain
-reference they are tested against.
+**Two backends** (the ``backend`` argument of :func:`align`). ``"reference"`` runs
+:func:`reference_iterations`, these equations as tensor operations, differentiated by
+autograd: what a reader copies, and what every other path is tested against. ``"compiled"``
+runs the same arithmetic as compiled CPU loops with an analytic backward pass
+(``tcref.unrolled``, over the numba loops of ``tcref.compiled``): a few passes over the
+pixels per iteration instead of a dozen tensor operations, equal to the reference to
+rounding (``tests/test_unrolled.py``). ``"auto"`` (the default) takes the compiled loops
+where they can run (CPU float32/float64 tensors, no gradient of the depth or the
+intrinsics) and the reference elsewhere (CUDA, gradients of the depth or the intrinsics).
+Second derivatives (``create_graph=True``) need ``backend="reference"``: the compiled
+backward pass is not itself differentiable, and says so.
 
 **Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting
 from the last estimate of the coarser one; intrinsics from
@@ -94,11 +93,10 @@ from the last estimate of the coarser one; intrinsics from
 import torch
 import torch.nn.functional as F
 
-from tcref import camera, unrolled, warp
+from tcref import camera, se3, unrolled, warp
 from tcref.checks import check_batch, check_image, check_tensor
-from tcref.gauss_newton import (DAMPING, MAX_STEP, jacobian_factors, limit_step, prepare_level,  # noqa: F401
-                                solve, step_metric)
 from tcref.robust import huber
+from tcref.solver import DAMPING, MAX_STEP, limit_step, solve, step_metric
 
 GAMMA = 0.1  # Huber threshold, in feature units (intensity in [0, 1] for raw images)
 BACKENDS = ("auto", "reference", "compiled")  # how align runs a level's iterations (see align)
@@ -166,9 +164,57 @@ def reference_jacobian(F_r, D_r, K_r):
     Returns:
         ``(B, H*W, C, 6)``, row-major pixel order.
     """
-    gradient, J_pixel = jacobian_factors(F_r, D_r, K_r)
-    J = torch.einsum("bacn,bakn->bnck", gradient, J_pixel)  # (B, N, C, 6)
-    return J * (D_r.reshape(D_r.shape[0], -1, 1, 1) > 0)
+    B, C, H, W = F_r.shape
+    gradient_y, gradient_x = torch.gradient(F_r, dim=(2, 3))  # (B, C, H, W) each
+    gradient = torch.stack([gradient_x, gradient_y], -1).reshape(B, C, H * W, 2).transpose(1, 2)  # (B, N, C, 2)
+    J_pixel = warp.J_warp(camera.backproject(D_r, K_r), K_r)  # (B, N, 2, 6)
+    return gradient @ J_pixel * (D_r.reshape(B, -1, 1, 1) > 0)  # (B, N, C, 6)
+
+
+def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma=GAMMA, damping=DAMPING,
+                         max_step=MAX_STEP):
+    r"""The plain inverse-compositional Gauss-Newton iteration of one level, as its equations.
+
+    Once: :math:`J_u` ``(C, 6)`` (:func:`reference_jacobian`) and :math:`J_u^\top J_u`. Then
+    ``iterations`` times, at the pose :math:`T`:
+
+    .. math::
+        r_u = F_q(u') - F_r(u), \quad w_u = S_r(u)\, S_q(u')\, w_\gamma(\lVert r_u \rVert)\, [u \text{ valid}],
+        \quad H = \sum_u w_u J_u^\top J_u, \quad g = \sum_u w_u J_u^\top r_u,
+
+    :math:`\delta` = ``limit_step(solve(H, g))`` (``tcref.solver``) and
+    :math:`T \leftarrow T \exp(-\delta)`. Differentiable by autograd with respect to every
+    input, to any order. ``backend="reference"`` of :func:`align`.
+
+    Args:
+        F_r ... K_q: as :func:`align`, checked, one dtype and device, saliency given.
+        T: ``(B, 4, 4)`` the initial ``T_q_r``.
+        iterations: number of steps.
+        gamma: Huber threshold, in feature units.
+        damping: the relative damping of ``tcref.solver.solve``.
+        max_step: the step limit, a fraction of the image size (``tcref.solver.limit_step``).
+
+    Returns:
+        list of ``iterations`` poses ``(B, 4, 4)``.
+    """
+    B, C, H, W = F_r.shape
+    J = reference_jacobian(F_r, D_r, K_r)  # (B, N, C, 6)
+    JTJ = J.transpose(2, 3) @ J  # (B, N, 6, 6) J_u^T J_u
+    metric = step_metric(warp.J_warp(camera.backproject(D_r, K_r), K_r), D_r)  # (B, 6, 6)
+    query = torch.cat([F_q, S_q], 1)  # (B, C+1, H_q, W_q): features and saliency sampled together
+    iterates = []
+    for _ in range(iterations):
+        uv, valid = warp.warp_coords(D_r, K_r, K_q, T)  # (B, H, W, 2), (B, 1, H, W)
+        sampled = warp.sample(query, uv)  # (B, C+1, H, W)
+        residual = sampled[:, :C] - F_r  # (B, C, H, W)
+        _, weight = huber(residual, gamma)  # (B, 1, H, W)
+        w = (S_r * sampled[:, C:] * weight * valid).reshape(B, H * W)  # (B, N) w_u
+        r = residual.reshape(B, C, H * W).transpose(1, 2)  # (B, N, C) r_u
+        hessian = torch.einsum("bn,bnkl->bkl", w, JTJ)  # (B, 6, 6) H
+        g = torch.einsum("bnc,bnck->bk", w[..., None] * r, J)  # (B, 6)
+        T = T @ se3.exp(-limit_step(solve(hessian, g, damping), metric, max_step * max(H, W)))
+        iterates.append(T)
+    return iterates
 
 
 def _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
@@ -205,7 +251,7 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
     Minimises Eq. (photometric-error) by ``iterations`` steps
     :math:`T \leftarrow T \exp(-H^{-1} g)` (module docstring), differentiable with
     respect to every feature and saliency map (and ``T_init``) through the sampling,
-    the weights, the solve and the unrolled iterations (``tcref.unrolled``).
+    the weights, the solve and the unrolled iterations.
 
     Args:
         F_r: ``(B, C, H, W)`` reference features.
@@ -218,8 +264,9 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
         T_init: ``(B, 4, 4)`` initial ``T_q_r``; ``None`` for the identity.
         iterations: number of Gauss-Newton steps.
         gamma: Huber threshold, in feature units.
-        backend: ``"reference"`` (the plain iteration, autograd), ``"compiled"`` (the compiled CPU
-            loops; an error where they cannot run) or ``"auto"`` (compiled where they can run).
+        backend: ``"reference"`` (:func:`reference_iterations`, autograd), ``"compiled"`` (the compiled
+            CPU loops of ``tcref.unrolled``; an error where they cannot run) or ``"auto"`` (compiled
+            where they can run, module docstring).
 
     Returns:
         list of ``iterations`` poses ``T_q_r``, each ``(B, 4, 4)``, the k-th after k steps.
@@ -227,7 +274,9 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     F_q, S_r, S_q, D_r, K_r, K_q, T = _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init)
-    return unrolled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma, backend)
+    if backend == "compiled" or (backend == "auto" and unrolled.supports(F_r, D_r, K_r, K_q)):
+        return unrolled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
+    return reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
 
 
 def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16, 12, 8, 4),

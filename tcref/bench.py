@@ -5,9 +5,9 @@ runs them in order, prints each result and writes all of them to ``--out``
 (atomically). Adding a measurement is writing one such function and listing it.
 
 - ``registration``: median milliseconds per registration of :func:`tcref.align.align_pyramid`
-  (160×96, 16/12/8/4 iterations) for B = 1 and 8, C = 1 and 16, 1 and 2 threads, next
-  to :func:`straightforward_align_pyramid`, which rebuilds the Hessian from the
-  Jacobian every iteration, timed in the same run (interleaved), and their ratio.
+  (160×96, 16/12/8/4 iterations) for B = 1 and 8, C = 1 and 16, 1 and 2 threads, with
+  ``backend="compiled"`` next to ``backend="reference"`` (the plain iteration of
+  ``tcref.align``), timed in the same run (interleaved), and their ratio.
 - ``registration_backward``: median milliseconds of a forward + backward pass of one
   pyramid registration with respect to all features and saliency (the training cost).
 - ``training``: training triplets/s (``tcref.train.training_throughput``), full and VO loss,
@@ -25,9 +25,8 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from tcref import align, camera, se3, warp
+from tcref import align, se3, warp
 from tcref.files import check_output, write_json
-from tcref.robust import huber
 
 FAR = 1e6  # metres: the depth at which exact_reference draws pixels without depth
 
@@ -110,53 +109,6 @@ def exact_reference(query, D_r, K_r, K_q, T_q_r, margin=0):
     return warp.sample(query, uv + margin), D_r * inside
 
 
-def straightforward_align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16,
-                          gamma=align.GAMMA):
-    r"""The same registration as :func:`tcref.align.align`, written plainly: the baseline.
-
-    Every iteration warps with ``tcref.warp.warp_coords`` (backprojecting again),
-    samples features and saliency separately, and **rebuilds the Hessian from the
-    Jacobian**, :math:`H = \sum_u w_u J_u^\top J_u`, ``(C, 6)`` per pixel, instead of
-    summing the precomputed blocks :math:`A_u`; the same solve and step limit. Same
-    iterates, up to rounding.
-    """
-    B, C, H, W = F_r.shape
-    T = torch.eye(4, dtype=F_r.dtype).expand(B, 4, 4) if T_init is None else T_init
-    S_r = torch.ones_like(F_r[:, :1]) if S_r is None else S_r
-    S_q = torch.ones_like(F_q[:, :1]) if S_q is None else S_q
-    J = align.reference_jacobian(F_r, D_r, K_r)  # (B, N, C, 6)
-    metric = align.step_metric(warp.J_warp(camera.backproject(D_r, K_r), K_r).permute(0, 2, 3, 1), D_r)  # (B, 6, 6)
-    max_step = align.MAX_STEP * max(H, W)  # pixels
-    iterates = []
-    for _ in range(iterations):
-        uv, valid = warp.warp_coords(D_r, K_r, K_q, T)  # (B, H, W, 2), (B, 1, H, W)
-        residual = warp.sample(F_q, uv) - F_r  # (B, C, H, W)
-        _, weight = huber(residual, gamma)  # (B, 1, H, W)
-        w = (S_r * warp.sample(S_q, uv) * weight * valid).reshape(B, H * W)  # (B, N)
-        r = residual.reshape(B, C, H * W).transpose(1, 2)  # (B, N, C)
-        Hessian = torch.einsum("bnci,bn,bncj->bij", J, w, J)  # (B, 6, 6)
-        g = torch.einsum("bnci,bn,bnc->bi", J, w, r)  # (B, 6)
-        T = T @ se3.exp(-align.limit_step(align.solve(Hessian, g), metric, max_step))
-        iterates.append(T)
-    return iterates
-
-
-def straightforward_align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None,
-                                  iterations=(16, 12, 8, 4), gamma=align.GAMMA):
-    """:func:`tcref.align.align_pyramid` with :func:`straightforward_align` at each level."""
-    levels = len(F_r)
-    S_r = [None] * levels if S_r is None else S_r
-    S_q = [None] * levels if S_q is None else S_q
-    depths = align.depth_pyramid(D_r, levels)
-    iterates = []
-    for level in reversed(range(levels)):
-        iterates += straightforward_align(F_r[level], S_r[level], depths[level], camera.scale_intrinsics(K_r, level),
-                                          F_q[level], S_q[level], camera.scale_intrinsics(K_q, level),
-                                          T_init=iterates[-1] if iterates else T_init,
-                                          iterations=iterations[levels - 1 - level], gamma=gamma)
-    return iterates
-
-
 # ---------------------------------------------------------------- measurements
 
 BATCHES = (1, 8)
@@ -183,28 +135,28 @@ def _milliseconds(function):
 
 
 def measure_registration(args):
-    """ms per registration, ``align_pyramid`` vs ``straightforward_align_pyramid``, interleaved."""
+    """ms per registration, ``align_pyramid`` with ``backend="compiled"`` vs ``"reference"``, interleaved."""
     rows = []
     for threads in args.threads:
         torch.set_num_threads(threads)
         for batch in BATCHES:
             for channels in CHANNELS:
                 inputs, _ = _pyramid_inputs(batch, channels)
-                fast, plain = [], []
+                compiled, reference = [], []
                 with torch.no_grad():
-                    align.align_pyramid(*inputs)  # warm-up
-                    straightforward_align_pyramid(*inputs)
+                    for backend in ("compiled", "reference"):  # warm-up
+                        align.align_pyramid(*inputs, backend=backend)
                     for repeat in range(args.repeats):
-                        fast.append(_milliseconds(lambda: align.align_pyramid(*inputs)))
+                        compiled.append(_milliseconds(lambda: align.align_pyramid(*inputs, backend="compiled")))
                         if repeat < args.baseline_repeats:
-                            plain.append(_milliseconds(lambda: straightforward_align_pyramid(*inputs)))
-                ms, ms_plain = statistics.median(fast) / batch, statistics.median(plain) / batch
+                            reference.append(_milliseconds(lambda: align.align_pyramid(*inputs, backend="reference")))
+                ms, ms_reference = statistics.median(compiled) / batch, statistics.median(reference) / batch
                 rows.append(dict(threads=threads, batch=batch, channels=channels,
                                  ms_per_registration=round(ms, 3),
-                                 straightforward_ms_per_registration=round(ms_plain, 3),
-                                 speedup=round(ms_plain / ms, 2)))
-                print(f"registration  threads={threads} B={batch} C={channels:2d}: {ms:7.2f} ms "
-                      f"(straightforward {ms_plain:7.2f} ms, {ms_plain / ms:.1f}x)", flush=True)
+                                 reference_ms_per_registration=round(ms_reference, 3),
+                                 speedup=round(ms_reference / ms, 2)))
+                print(f"registration  threads={threads} B={batch} C={channels:2d}: {ms:7.2f} ms compiled "
+                      f"(reference {ms_reference:7.2f} ms, {ms_reference / ms:.1f}x)", flush=True)
     return rows
 
 
@@ -274,7 +226,7 @@ def configure_parser(parser):
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch.set_num_threads values")
     parser.add_argument("--repeats", type=int, default=15, help="timed runs per configuration (median)")
     parser.add_argument("--baseline-repeats", type=int, default=5,
-                        help="timed runs of the straightforward baseline (it is slow)")
+                        help="timed runs of the reference backend (it is slower)")
 
 
 def main(args):

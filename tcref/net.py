@@ -167,7 +167,7 @@ class FeatureSaliencyNet(nn.Module):
         for level in reversed(range(LEVELS)):
             x = F.interpolate(x, size=skips[level].shape[-2:], mode="bilinear", align_corners=False)
             x = self.decoder[level](torch.cat([x, skips[level]], 1))  # (B, widths[l], H/2^l, W/2^l)
-            # Returned channels-last, as computed: the CPU solver (tcref.kernels) reads a pixel's channels side by side.
+            # Returned channels-last, as computed: the CPU solver (tcref.compiled) reads a pixel's channels together.
             features[level] = torch.sigmoid(self.feature_heads[level](x))  # (B, 16, H/2^l, W/2^l)
             saliency[level] = torch.sigmoid(self.saliency_heads[level](x)).contiguous()  # (B, 1, H/2^l, W/2^l)
         return features, saliency

@@ -3,8 +3,9 @@
 The exactly rendered scene is ``tcref.bench.analytic_scene``: the reference is *defined*
 as the warp of the query texture, so the true pose is an exact, zero-cost minimum.
 Tolerances: recovery to 1 mm and 0.05° (the issue's bar) in float64 and float32;
-float64 identities (batching, the fused iteration against the plain one, the Jacobian
-against autograd) to 1e-9 or tighter.
+float64 identities (batching, the Jacobian against autograd) to 1e-9 or tighter. The
+checks of behaviour run both backends; the compiled one against the reference is
+``tests/test_unrolled.py``.
 """
 
 import math
@@ -14,12 +15,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from tcref import align, camera, data, se3, unrolled, warp
+from tcref import align, camera, data, se3, solver, warp
 from tcref.baselines import grayscale
-from tcref.bench import analytic_scene, exact_reference, straightforward_align, straightforward_align_pyramid
+from tcref.bench import analytic_scene, exact_reference
 
 DATA = Path(__file__).resolve().parent.parent / "data_small"
 needs_data = pytest.mark.skipif(not (DATA / "manifest.json").is_file(), reason="data_small/ is not built")
+BACKENDS = ("compiled", "reference")
 
 
 def offsets(n, metres, degrees, seed=0):
@@ -48,11 +50,12 @@ def level_args(scene):
 
 # ---------------------------------------------------------------- recovering known poses
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_pyramid_recovers_known_poses_from_identity(dtype):
+def test_pyramid_recovers_known_poses_from_identity(dtype, backend):
     T_true = torch.cat([offsets(4, 0.3, 3.0, seed=1), offsets(2, 0.15, 1.0, seed=2)])
     scene = analytic_scene(batch=6, T_q_r=T_true, dtype=dtype, seed=4)
-    iterates = align.align_pyramid(*pyramid_args(scene))
+    iterates = align.align_pyramid(*pyramid_args(scene), backend=backend)
     assert len(iterates) == 16 + 12 + 8 + 4
     assert all(T.dtype == dtype and T.shape == (6, 4, 4) for T in iterates)
     translation, rotation = errors(iterates[-1].double(), T_true)
@@ -96,11 +99,12 @@ def test_single_level_recovers_small_offsets():
     assert translation.max() < 1e-3 and rotation.max() < 0.05
 
 
-def test_the_sign_of_the_inverse_compositional_update():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_sign_of_the_inverse_compositional_update(backend):
     """From identity, T exp(-delta) lands near a 1 cm / 0.1° pose; T exp(+delta) moves away."""
     T_true = offsets(4, 0.01, 0.1, seed=30)
     scene = analytic_scene(batch=4, T_q_r=T_true, seed=31)
-    T_1 = align.align(*level_args(scene), iterations=1)[0]  # = exp(-delta)
+    T_1 = align.align(*level_args(scene), iterations=1, backend=backend)[0]  # = exp(-delta)
     before, _ = errors(torch.eye(4, dtype=torch.float64).expand(4, 4, 4), T_true)
     after, _ = errors(T_1, T_true)
     wrong_sign, _ = errors(se3.inv(T_1), T_true)  # = exp(+delta)
@@ -147,80 +151,61 @@ def degenerate_cases():
     }
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("case", list(degenerate_cases()))
-def test_degenerate_systems_leave_the_pose_unchanged_with_finite_gradients(case):
+def test_degenerate_systems_leave_the_pose_unchanged_with_finite_gradients(case, backend):
     F_r, S_r, D_r, K_r, F_q, S_q, K_q = degenerate_cases()[case]
     leaves = [x.clone().requires_grad_(True) for x in (F_r, S_r, F_q, S_q)]
     T_init = offsets(2, 0.05, 0.5, seed=12)
-    iterates = align.align(leaves[0], leaves[1], D_r, K_r, leaves[2], leaves[3], K_q, T_init=T_init, iterations=3)
+    iterates = align.align(leaves[0], leaves[1], D_r, K_r, leaves[2], leaves[3], K_q, T_init=T_init, iterations=3,
+                           backend=backend)
     for T in iterates:
         assert torch.equal(T, T_init)
     torch.stack(iterates).sum().backward()
     assert all(torch.isfinite(x.grad).all() for x in leaves)
 
 
-def test_non_finite_features_leave_the_pose_unchanged():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_non_finite_features_leave_the_pose_unchanged(backend):
     scene = analytic_scene(batch=2, T_q_r=offsets(2, 0.1, 1.0, seed=13), seed=14)
     F_q = scene["F_q"].clone()
     F_q[0, 0, 40, 60] = float("nan")
     F_q[1, 0, 10, 10] = float("inf")
-    iterates = align.align(scene["F_r"], None, scene["D_r"], scene["K"], F_q, None, scene["K"], iterations=2)
+    iterates = align.align(scene["F_r"], None, scene["D_r"], scene["K"], F_q, None, scene["K"], iterations=2,
+                           backend=backend)
     for T in iterates:
         assert torch.equal(T, torch.eye(4, dtype=torch.float64).expand(2, 4, 4))
 
 
-def test_rank_deficient_system_moves_only_the_observable_direction():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_rank_deficient_system_moves_only_the_observable_direction(backend):
     """One valid pixel: H = w J^T J has rank 1, and the step is along J^T (finite)."""
     scene = analytic_scene(batch=1, T_q_r=offsets(1, 0.05, 0.5, seed=15), seed=16)
     D_r = torch.zeros_like(scene["D_r"])
     D_r[0, 0, 48, 80] = scene["D_r"][0, 0, 48, 80]
-    T = align.align(scene["F_r"], None, D_r, scene["K"], scene["F_q"], None, scene["K"], iterations=1)[0]
+    T = align.align(scene["F_r"], None, D_r, scene["K"], scene["F_q"], None, scene["K"], iterations=1,
+                    backend=backend)[0]
     step = se3.log(T)[0]  # -delta
     J = align.reference_jacobian(scene["F_r"], D_r, scene["K"])[0, 48 * 160 + 80, 0]  # (6,)
     assert torch.isfinite(step).all() and step.norm() > 0
     assert abs(torch.dot(step, J)) / (step.norm() * J.norm()) > 1 - 1e-9
 
 
-def test_a_nearly_textureless_system_takes_a_bounded_step():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_nearly_textureless_system_takes_a_bounded_step(backend):
     """Features with 1e-6 of texture and a brightness offset: the Gauss-Newton step is
     r / J, kilometres; the trust region shortens it to a quarter of the image (RMS)."""
     scene = analytic_scene(batch=2, T_q_r=offsets(2, 0.1, 1.0, seed=36), seed=37)
     F_r, F_q = 0.5 + 1e-6 * scene["F_r"], 0.6 + 1e-6 * scene["F_q"]
-    T_1 = align.align(F_r, None, scene["D_r"], scene["K"], F_q, None, scene["K"], iterations=1)[0]
+    T_1 = align.align(F_r, None, scene["D_r"], scene["K"], F_q, None, scene["K"], iterations=1, backend=backend)[0]
     delta = -se3.log(T_1)  # (B, 6)
-    J_pixel = align.jacobian_factors(F_r, scene["D_r"], scene["K"])[1]
-    metric = align.step_metric(J_pixel, scene["D_r"])
+    J_pixel = warp.J_warp(camera.backproject(scene["D_r"], scene["K"]), scene["K"])  # (B, N, 2, 6)
+    metric = solver.step_metric(J_pixel, scene["D_r"])
     rms = (delta[:, None] @ metric @ delta[..., None]).sqrt().flatten()
-    assert torch.allclose(rms, torch.full_like(rms, align.MAX_STEP * 160), rtol=1e-6)
+    assert torch.allclose(rms, torch.full_like(rms, solver.MAX_STEP * 160), rtol=1e-6)
 
 
-def test_step_metric_is_the_mean_squared_pixel_motion():
-    scene = analytic_scene(batch=2, seed=38)
-    delta = 1e-4 * torch.randn(2, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(39))
-    J_pixel = align.jacobian_factors(scene["F_r"], scene["D_r"], scene["K"])[1]
-    predicted = (delta[:, None] @ align.step_metric(J_pixel, scene["D_r"]) @ delta[..., None]).flatten()
-    uv_0, _ = warp.warp_coords(scene["D_r"], scene["K"], scene["K"], se3.exp(0 * delta))
-    uv_1, _ = warp.warp_coords(scene["D_r"], scene["K"], scene["K"], se3.exp(delta))
-    valid = (scene["D_r"] > 0)[:, 0]
-    measured = torch.stack([((uv_1 - uv_0)[b][valid[b]] ** 2).sum(-1).mean() for b in range(2)])
-    assert torch.allclose(predicted, measured, rtol=1e-3)
-
-
-def test_solve_never_raises_and_is_zero_for_empty_or_non_finite_systems():
-    H = torch.zeros(3, 6, 6, dtype=torch.float64)
-    H[2] = float("nan")
-    g = torch.zeros(3, 6, dtype=torch.float64)
-    g[1] = float("inf")
-    assert torch.equal(align.solve(H, g), torch.zeros(3, 6, dtype=torch.float64))
-    torch.manual_seed(32)
-    for dtype in (torch.float32, torch.float64):  # well conditioned: the damping is invisible
-        A = torch.randn(2, 60, 6, dtype=dtype)
-        H, g = A.transpose(1, 2) @ A, torch.randn(2, 6, dtype=dtype)
-        rtol = 1e-4 if dtype == torch.float32 else 1e-5
-        assert torch.allclose(align.solve(H, g), torch.linalg.solve(H, g), rtol=rtol, atol=0)
-
-
-# ---------------------------------------------------------------- the Jacobian and the blocks
+# ---------------------------------------------------------------- the Jacobian
 
 def test_reference_jacobian_against_autograd():
     """On an affine image central differences are exact, so J_u must equal the autograd
@@ -248,123 +233,7 @@ def test_reference_jacobian_against_autograd():
     assert torch.equal(J[0, 5 * W + 7], torch.zeros(C, 6, dtype=torch.float64))
 
 
-def test_precomputed_factors_give_the_normal_equations():
-    """H = sum_u w_u S_r J_u^T J_u and g = sum_u w_u S_r J_u^T r_u from the per-level factors
-    (tcref.gauss_newton) equal the sums over the full Jacobian of reference_jacobian."""
-    torch.manual_seed(18)
-    F_r, S_r = torch.rand(2, 4, 6, 8, dtype=torch.float64), torch.rand(2, 1, 6, 8, dtype=torch.float64)
-    D_r = torch.rand(2, 1, 6, 8, dtype=torch.float64) + 1
-    D_r[1, 0, 2, 3] = 0
-    K = torch.tensor([[6.0, 0, 3.5], [0, 6.0, 2.5], [0, 0, 1]], dtype=torch.float64).expand(2, 3, 3)
-    system = align.prepare_level(F_r, S_r, D_r, K, F_r, S_r, K)
-    J = align.reference_jacobian(F_r, D_r, K)  # (B, N, C, 6)
-    S = S_r.reshape(2, -1, 1, 1)
-    w = torch.rand(2, 1, 48, dtype=torch.float64)
-    weighted_G_J = (system["G_J"].reshape(2, 6, 2, 48) * w[:, :, None]).reshape(2, 6, 96)
-    expected_H = torch.einsum("bnci,bn,bncj->bij", S * J, w[:, 0], J)
-    assert torch.allclose(system["J_pixel"] @ weighted_G_J.transpose(1, 2), expected_H, atol=1e-12)
-    r = torch.randn(2, 4, 48, dtype=torch.float64)  # g = sum_u S_r J_u^T r_u, through the factors
-    g = system["J_pixel"] @ (system["gradient"] * r[:, None]).sum(2).reshape(2, -1, 1)
-    assert torch.allclose(g[..., 0], torch.einsum("bnck,bnc->bk", S * J, r.transpose(1, 2)), atol=1e-12)
-
-
-# ---------------------------------------------------------------- equivalences and gradients
-
-def with_saliency(*pyramids, seed):
-    """Random saliency in [0.5, 1) at every level of the given feature pyramids."""
-    g = torch.Generator().manual_seed(seed)
-    return [[0.5 + 0.5 * torch.rand(f[:, :1].shape, generator=g, dtype=f.dtype) for f in F] for F in pyramids]
-
-
-def iterates_and_gradients(solver, F_r, S_r, D_r, K, F_q, S_q, iterations=(16, 12, 8, 4)):
-    """Every iterate ``(K, B, 4, 4)`` of ``solver`` (an ``align_pyramid``), and the gradients of a
-    fixed random weighting of all of them with respect to every feature and saliency map."""
-    leaves = [x.detach().clone().requires_grad_(True) for x in F_r + S_r + F_q + S_q]
-    L = len(F_r)
-    T = torch.stack(solver(leaves[:L], leaves[L:2 * L], D_r, K, leaves[2 * L:3 * L], leaves[3 * L:], K,
-                           iterations=iterations))
-    weights = torch.randn(T.shape, generator=torch.Generator().manual_seed(41), dtype=torch.float64)
-    gradients = torch.autograd.grad((T * weights.to(T.dtype)).sum(), leaves)
-    return T.detach(), gradients
-
-
-def assert_gradients_equal(fast, plain, rtol):
-    for a, b in zip(fast, plain):
-        assert torch.isfinite(a).all() and (a - b).abs().max() <= rtol * b.abs().max().clamp(min=1e-30)
-
-
-def test_fast_solver_follows_the_straightforward_one():
-    """The fast solver (per-level factors, fused sampling, the analytic backward of tcref.unrolled)
-    gives the iterates and gradients of the plain implementation that rebuilds H from J every
-    iteration under autograd (tcref.bench), at one level and over the pyramid, float64."""
-    scene = analytic_scene(batch=2, channels=3, T_q_r=offsets(2, 0.2, 2.0, seed=19), seed=20)
-    S_r, S_q = torch.rand_like(scene["D_r"]), torch.rand_like(scene["D_r"])
-    args = (scene["F_r"], S_r, scene["D_r"], scene["K"], scene["F_q"], S_q, scene["K"])
-    T_init = offsets(2, 0.05, 0.5, seed=21)
-    for fast, plain in zip(align.align(*args, T_init=T_init, iterations=5),
-                           straightforward_align(*args, T_init=T_init, iterations=5)):
-        assert torch.allclose(fast, plain, atol=1e-12, rtol=0)
-    F_r, F_q = align.image_pyramid(scene["F_r"]), align.image_pyramid(scene["F_q"])
-    S_r, S_q = with_saliency(F_r, F_q, seed=42)
-    pyramid = (F_r, S_r, scene["D_r"], scene["K"], F_q, S_q)
-    T_fast, grad_fast = iterates_and_gradients(align.align_pyramid, *pyramid, iterations=(3, 3, 2, 2))
-    T_plain, grad_plain = iterates_and_gradients(straightforward_align_pyramid, *pyramid, iterations=(3, 3, 2, 2))
-    assert torch.allclose(T_fast, T_plain, atol=1e-12, rtol=0)
-    assert_gradients_equal(grad_fast, grad_plain, rtol=1e-9)
-
-
-@pytest.mark.parametrize("dtype, atol, rtol", [(torch.float64, 1e-12, 1e-9), (torch.float32, 5e-6, 2e-3)])
-def test_compiled_loops_follow_the_torch_iteration(monkeypatch, dtype, atol, rtol):
-    """tcref.kernels (the CPU path) against autograd through tcref.gauss_newton.step (the path of
-    other devices): every iterate and the gradients of every feature and saliency map, over the pyramid.
-    float32: measured 6e-7 on the iterates and 1.0e-3 relative on the saliency of level 0 (the loops
-    compute the geometry in float64 and sum in another order, the torch form all in float32);
-    1e-12 and 3e-12 in float64."""
-    scene = analytic_scene(batch=2, channels=3, T_q_r=offsets(2, 0.2, 2.0, seed=45), dtype=dtype, seed=46)
-    F_r, F_q = align.image_pyramid(scene["F_r"]), align.image_pyramid(scene["F_q"])
-    S_r, S_q = with_saliency(F_r, F_q, seed=47)
-    pyramid = (F_r, S_r, scene["D_r"], scene["K"], F_q, S_q)
-    T_compiled, grad_compiled = iterates_and_gradients(align.align_pyramid, *pyramid, iterations=(3, 3, 2, 2))
-    monkeypatch.setattr(unrolled, "compiled", lambda *args: False)
-    T_torch, grad_torch = iterates_and_gradients(align.align_pyramid, *pyramid, iterations=(3, 3, 2, 2))
-    assert torch.allclose(T_compiled, T_torch, atol=atol, rtol=0)
-    assert_gradients_equal(grad_compiled, grad_torch, rtol=rtol)
-
-
-@needs_data
-@pytest.mark.parametrize("dtype, atol", [(torch.float64, 1e-12), (torch.float32, 5e-6)])
-def test_fast_solver_follows_the_straightforward_one_on_bundled_pairs(dtype, atol):
-    """Two overcast pairs of the test town (raw intensity, true depth, random saliency), 16/12/8/4
-    iterations: every iterate, and in float64 the gradients. float32 tolerance: measured 2.6e-6 m
-    (translations of 1.4 m; rotation entries within 1.2e-7), where float32 and float64 differ by mm."""
-    frames = [(data.load_frame(DATA, "test_01_overcast", i), data.load_frame(DATA, "test_07_overcast", i))
-              for i in (2, 9)]
-    F_r, F_q = (align.image_pyramid(grayscale(torch.stack([pair[k].rgb for pair in frames])).to(dtype))
-                for k in (0, 1))
-    S_r, S_q = with_saliency(F_r, F_q, seed=44)
-    D_r = torch.stack([r.depth_true for r, _ in frames]).to(dtype)
-    K = torch.stack([r.K for r, _ in frames]).to(dtype)
-    T_fast, grad_fast = iterates_and_gradients(align.align_pyramid, F_r, S_r, D_r, K, F_q, S_q)
-    T_plain, grad_plain = iterates_and_gradients(straightforward_align_pyramid, F_r, S_r, D_r, K, F_q, S_q)
-    assert torch.allclose(T_fast, T_plain, atol=atol, rtol=0)
-    if dtype == torch.float64:
-        assert_gradients_equal(grad_fast, grad_plain, rtol=1e-9)
-
-
-@pytest.mark.parametrize("case", list(degenerate_cases()))
-def test_fast_solver_follows_the_straightforward_one_on_degenerate_inputs(case):
-    F_r, S_r, D_r, K_r, F_q, S_q, K_q = degenerate_cases()[case]
-    T_init = offsets(2, 0.05, 0.5, seed=12)
-    results = []
-    for solver in (align.align, straightforward_align):
-        leaves = [x.clone().requires_grad_(True) for x in (F_r, S_r, F_q, S_q)]
-        T = torch.stack(solver(leaves[0], leaves[1], D_r, K_r, leaves[2], leaves[3], K_q, T_init=T_init,
-                               iterations=3))
-        results.append((T.detach(), torch.autograd.grad(T.sum(), leaves)))
-    (T_fast, grad_fast), (T_plain, grad_plain) = results
-    assert torch.equal(T_fast, T_plain)
-    assert_gradients_equal(grad_fast, grad_plain, rtol=1e-9)
-
+# ---------------------------------------------------------------- batching, precision, gradients
 
 def test_a_batch_equals_separate_calls():
     scene = analytic_scene(batch=3, channels=2, T_q_r=offsets(3, 0.3, 3.0, seed=22), seed=23)
@@ -384,7 +253,8 @@ def test_float32_follows_float64():
     assert torch.allclose(torch.stack(T32).double(), torch.stack(T64), atol=1e-4)
 
 
-def test_gradcheck_through_two_iterations():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_gradcheck_through_two_iterations(backend):
     """Features and saliency of both images, float64, a tiny image (8×10, two channels)."""
     torch.manual_seed(26)
     B, C, H, W = 1, 2, 8, 10
@@ -395,7 +265,8 @@ def test_gradcheck_through_two_iterations():
     T_init = offsets(B, 0.02, 0.3, seed=27)
 
     def final_pose(F_r, S_r, F_q, S_q):
-        return align.align(F_r, S_r, D_r, K, F_q, S_q, K, T_init=T_init, iterations=2, gamma=0.3)[-1]
+        return align.align(F_r, S_r, D_r, K, F_q, S_q, K, T_init=T_init, iterations=2, gamma=0.3,
+                           backend=backend)[-1]
 
     assert torch.autograd.gradcheck(final_pose, (F_r, S_r, F_q, S_q))
 
@@ -439,6 +310,8 @@ def test_argument_errors_name_the_argument():
                     None, scene["K"])
     with pytest.raises(ValueError, match="T_init"):
         align.align(*level_args(scene), T_init=torch.eye(4, dtype=torch.float64))
+    with pytest.raises(ValueError, match="backend"):
+        align.align(*level_args(scene), backend="numba")
     with pytest.raises(ValueError, match="iterations"):
         align.align_pyramid(*pyramid_args(scene), iterations=(16, 12, 8))
     with pytest.raises(ValueError, match=r"F_r\[1\]"):
