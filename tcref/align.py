@@ -165,10 +165,12 @@ def reference_jacobian(F_r, D_r, K_r):
         ``(B, H*W, C, 6)``, row-major pixel order.
     """
     B, C, H, W = F_r.shape
-    gradient_y, gradient_x = torch.gradient(F_r, dim=(2, 3))  # (B, C, H, W) each
-    gradient = torch.stack([gradient_x, gradient_y], -1).reshape(B, C, H * W, 2).transpose(1, 2)  # (B, N, C, 2)
+    gradient_x, gradient_y = (x.reshape(B, C, H * W, 1).transpose(1, 2)  # (B, N, C, 1) each
+                              for x in reversed(torch.gradient(F_r, dim=(2, 3))))
     J_pixel = warp.J_warp(camera.backproject(D_r, K_r), K_r)  # (B, N, 2, 6)
-    return gradient @ J_pixel * (D_r.reshape(B, -1, 1, 1) > 0)  # (B, N, C, 6)
+    # (C, 2) @ (2, 6) per pixel, as two outer products (N tiny matrix products would be slower)
+    J = gradient_x * J_pixel[:, :, None, 0] + gradient_y * J_pixel[:, :, None, 1]  # (B, N, C, 6)
+    return J * (D_r.reshape(B, -1, 1, 1) > 0)
 
 
 def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma=GAMMA, damping=DAMPING,
@@ -200,6 +202,7 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
     B, C, H, W = F_r.shape
     J = reference_jacobian(F_r, D_r, K_r)  # (B, N, C, 6)
     JTJ = J.transpose(2, 3) @ J  # (B, N, 6, 6) J_u^T J_u
+    J_rows = J.reshape(B, H * W * C, 6)  # the C rows of every J_u, stacked
     metric = step_metric(warp.J_warp(camera.backproject(D_r, K_r), K_r), D_r)  # (B, 6, 6)
     query = torch.cat([F_q, S_q], 1)  # (B, C+1, H_q, W_q): features and saliency sampled together
     iterates = []
@@ -211,7 +214,7 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
         w = (S_r * sampled[:, C:] * weight * valid).reshape(B, H * W)  # (B, N) w_u
         r = residual.reshape(B, C, H * W).transpose(1, 2)  # (B, N, C) r_u
         hessian = torch.einsum("bn,bnkl->bkl", w, JTJ)  # (B, 6, 6) H
-        g = torch.einsum("bnc,bnck->bk", w[..., None] * r, J)  # (B, 6)
+        g = torch.einsum("bm,bmk->bk", (w[..., None] * r).reshape(B, -1), J_rows)  # (B, 6), over the N C rows
         T = T @ se3.exp(-limit_step(solve(hessian, g, damping), metric, max_step * max(H, W)))
         iterates.append(T)
     return iterates
