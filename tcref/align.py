@@ -165,8 +165,8 @@ def reference_jacobian(F_r, D_r, K_r):
         ``(B, H*W, C, 6)``, row-major pixel order.
     """
     B, C, H, W = F_r.shape
-    gradient_x, gradient_y = (x.reshape(B, C, H * W, 1).transpose(1, 2)  # (B, N, C, 1) each
-                              for x in reversed(torch.gradient(F_r, dim=(2, 3))))
+    gradient_y, gradient_x = (x.reshape(B, C, H * W, 1).transpose(1, 2)  # (B, N, C, 1) each
+                              for x in torch.gradient(F_r, dim=(2, 3)))  # along the rows (y), the columns (x)
     J_pixel = warp.J_warp(camera.backproject(D_r, K_r), K_r)  # (B, N, 2, 6)
     # (C, 2) @ (2, 6) per pixel, as two outer products (N tiny matrix products would be slower)
     J = gradient_x * J_pixel[:, :, None, 0] + gradient_y * J_pixel[:, :, None, 1]  # (B, N, C, 6)
