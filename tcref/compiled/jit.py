@@ -6,7 +6,9 @@ but the machine code of a function also holds the functions it calls, compiled i
 :class:`PackageLocator` keys every function of this package by the hash of *all* its ``.py``
 files, so that an edit anywhere here recompiles everything that may contain it. (The
 constants the loops use are not in these files: they arrive as arguments, ``level.Settings``.)
-The cache lives in ``tcref/compiled/__pycache__``.
+The cache lives in ``tcref/compiled/__pycache__`` (``NUMBA_CACHE_DIR`` is not used for these
+files); where that folder is not writable (an installed, unchanging copy), numba's own locators
+take over. Registered by extending numba's list of locators (numba 0.68, pinned).
 """
 
 import hashlib
