@@ -21,7 +21,7 @@ and collects them.
 - ``confidence`` {method: {score: {"separation", "coverage"}}}: how well each confidence score of
   ``tcref.confidence`` tells the pairs within 0.25 m from the rest, and success among the accepted
   pairs as the accepted share grows;
-- ``per_pair`` and ``per_triplet``: the errors (and ``scores``) of every pair and triplet, for the plots.
+- ``per_pair`` and ``per_triplet``: the errors (and ``scores``, ``ceiling_t_m``) of every pair and triplet.
 """
 
 from pathlib import Path
@@ -300,7 +300,8 @@ def _results(root, methods, errors, conditions_r, conditions_q, saliency, loop, 
 def _ceiling_and_confidence(errors, ceiling, per_pair):
     """``ceiling`` (and ``ceiling_night``): success of each direct method started at the truth, per schedule;
     ``confidence``: per method and score, its ``separation`` of the pairs within 0.25 m from the rest and its
-    ``coverage`` curve (``tcref.confidence``); the scores of every pair go into ``per_pair["scores"]``."""
+    ``coverage`` curve (``tcref.confidence``); the scores and the ceiling's errors of every pair go into
+    ``per_pair["scores"]`` and ``per_pair["ceiling_t_m"]``."""
     night = np.array(["night" in pair for pair in zip(per_pair["condition_r"], per_pair["condition_q"])])
 
     def within(t_m, mask):  # share of the masked pairs within 0.25 m, None if there are none
@@ -318,6 +319,8 @@ def _ceiling_and_confidence(errors, ceiling, per_pair):
         scores[m] = {score: [round(v, 6) if np.isfinite(v) else None for v in values]
                      for score, values in e["scores"].items()}
     per_pair["scores"] = scores
+    per_pair["ceiling_t_m"] = {m: {key: [round(x, 5) for x in t_m] for key, t_m in schedules.items()}
+                               for m, schedules in ceiling.items()}
     return {"ceiling": rates["all"], "ceiling_night": rates["night"], "confidence": confident}
 
 
