@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from tcref import evaluate, floats
+from tcref import evaluate, floats, report
 from tcref.files import check_output
 
 PAIRS = 80  # test pairs the demo evaluates, spread evenly over the 240 (None: all of them)
@@ -42,7 +42,7 @@ def configure_parser(parser):
 
 def main(args):
     start = time.perf_counter()
-    evaluate.use_file_backend()
+    report.use_file_backend()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     root = bundled_root()
@@ -56,9 +56,9 @@ def main(args):
                                      progress=not args.quiet)
     print(f"\nRelocalization of {results['pairs']} of the {results['test_pairs']} test pairs of {root} "
           f"(python -m tcref evaluate runs them all), from the identity:")
-    print(evaluate.format_table(results))
+    print(report.format_table(results))
     print(f"\nPairs with a night frame ({results['night']['identity']['n']}):")
-    print(evaluate.format_table(results, "night"))
+    print(report.format_table(results, "night"))
     failures = {m: n for m, n in results["failures"].items() if n}
     if failures:
         print("\nPnP failures (identity answered): " + ", ".join(f"{m} {n}" for m, n in failures.items()))
@@ -71,7 +71,7 @@ def main(args):
         if name in saliency:
             print(f"Relative saliency of '{name}' ({results['relative_saliency_method']}), levels 0-3: "
                   + ", ".join(f"{v:.2f}" for v in saliency[name]))
-    paths = evaluate.write_outputs(results, args.out)
+    paths = report.write_outputs(results, args.out)
     print(f"\nwrote {len(paths)} files to {Path(args.out)}/ ({', '.join(p.name for p in paths)}) "
           f"in {time.perf_counter() - start:.0f} s")
     return 0

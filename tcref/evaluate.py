@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from tcref import baselines, confidence, floats
-from tcref.files import check_output, write_atomically, write_json
+from tcref import baselines, confidence, floats, report
+from tcref.files import check_output
 from tcref.metrics import (CLASSES, condition_order, condition_pair, median_matrix, pose_errors,
                            relative_pose_error, relative_saliency, summarize, summarize_saliency)
 from tcref.net import FeatureSaliencyNet
@@ -324,48 +324,6 @@ def _ceiling_and_confidence(errors, ceiling, per_pair):
     return {"ceiling": rates["all"], "ceiling_night": rates["night"], "confidence": confident}
 
 
-def format_ceiling(results):
-    """The ceiling as aligned text: within 0.25 m from the identity, then from the truth per schedule."""
-    keys = list(next(iter(results["ceiling"].values()), {}))
-    header = f"{'method':<17}{'identity':>10}" + "".join(f"{'truth ' + k:>18}" for k in keys)
-    lines = ["within 0.25 m, started at", header, "-" * len(header)]
-    for m, row in results["ceiling"].items():
-        lines.append(f"{baselines.label(m):<17}{results['methods'][m]['success@0.25']:>10.1%}"
-                     + "".join(f"{row[k]:>18.1%}" for k in keys))
-    return "\n".join(lines)
-
-
-def format_table(results, subset="methods"):
-    """The accuracy table of ``results[subset]`` as aligned text (one row per method)."""
-    header = (f"{'method':<17}{'<0.1 m':>8}{'<0.25 m':>9}{'<0.5 m':>8}{'median t':>10}{'median R':>10}"
-              f"{'AUC@1m':>8}{'n':>5}")
-    lines = [header, "-" * len(header)]
-    for m, row in results[subset].items():
-        if row["n"] == 0:
-            continue
-        lines.append(f"{baselines.label(m):<17}{row['success@0.1']:>8.1%}{row['success@0.25']:>9.1%}"
-                     f"{row['success@0.5']:>8.1%}{row['median_t_m']:>8.3f} m{row['median_r_deg']:>8.2f}°"
-                     f"{row['auc@1m']:>8.3f}{row['n']:>5}")
-    return "\n".join(lines)
-
-
-def write_outputs(results, out):
-    """``results.json`` and the plots of ``tcref.viz`` in folder ``out``, each written atomically.
-
-    Returns:
-        list of the paths written.
-    """
-    from tcref import viz  # here: matplotlib only when plotting
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = [write_json(out / "results.json", results)]
-    for name, figure in viz.benchmark_figures(results).items():
-        paths.append(write_atomically(out / f"{name}.png", lambda tmp: figure.savefig(tmp, format="png", dpi=110)))
-        viz.close(figure)
-    return paths
-
-
 DEFAULT_CHECKPOINTS = ("data_small/models/warmstart.pt", "data_small/models/ours.pt", "data_small/models/ours_vo.pt")
 
 
@@ -400,15 +358,8 @@ def parse_fallback(texts):
     return fallback
 
 
-def use_file_backend():
-    """Plot to files only (matplotlib's Agg backend): the command line never opens a window."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-
-
 def main(args):
-    use_file_backend()
+    report.use_file_backend()
     if args.threads < 1:
         raise ValueError(f"--threads: expected >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
@@ -428,9 +379,9 @@ def main(args):
     print(floats.describe())
     results = run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets,
                             args.batch_size, progress=not args.quiet, fallback=parse_fallback(args.fallback))
-    print(format_table(results))
+    print(report.format_table(results))
     if results["ceiling"]:
-        print(format_ceiling(results))
-    paths = write_outputs(results, args.out or Path(args.data) / "results")
+        print(report.format_ceiling(results))
+    paths = report.write_outputs(results, args.out or Path(args.data) / "results")
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0

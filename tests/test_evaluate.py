@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from tcref import __main__ as cli
-from tcref import bench, evaluate, se3, warp
+from tcref import bench, evaluate, report, se3, warp
 from tcref.net import CHECKPOINT_KIND, FeatureSaliencyNet
 
 
@@ -153,7 +153,7 @@ def test_fallback_answers_the_identity_below_the_threshold(fake_data, capsys):
     results = evaluate.run_benchmark(fake_data, {}, methods=["intensity"], max_triplets=0, progress=False,
                                      fallback={"intensity": ("levels", -float("inf"))})  # every pair accepted
     assert results["methods"]["intensity+fallback"] == results["methods"]["intensity"]
-    assert "Raw intensity + fallback" in evaluate.format_table(results)
+    assert "Raw intensity + fallback" in report.format_table(results)
     with pytest.raises(ValueError, match="fallback"):
         evaluate.run_benchmark(fake_data, {}, methods=["identity"], progress=False, fallback={"identity": ("cost", 0)})
     assert cli.main(["evaluate", "--data", str(fake_data), "--checkpoint", "--fallback", "intensity:cost"]) == 2

@@ -1,0 +1,61 @@
+"""``results.json`` for people: the accuracy and ceiling tables as text, and the figures written to files.
+
+The dict is :func:`tcref.evaluate.run_benchmark`'s (its keys are listed there); the figures are
+``tcref.viz``'s. Used by ``python -m tcref evaluate``, ``python -m tcref demo`` and notebook 08.
+"""
+
+from pathlib import Path
+
+from tcref import baselines
+from tcref.files import write_atomically, write_json
+
+
+def format_ceiling(results):
+    """The ceiling as aligned text: within 0.25 m from the identity, then from the truth per schedule."""
+    keys = list(next(iter(results["ceiling"].values()), {}))
+    header = f"{'method':<17}{'identity':>10}" + "".join(f"{'truth ' + k:>18}" for k in keys)
+    lines = ["within 0.25 m, started at", header, "-" * len(header)]
+    for m, row in results["ceiling"].items():
+        lines.append(f"{baselines.label(m):<17}{results['methods'][m]['success@0.25']:>10.1%}"
+                     + "".join(f"{row[k]:>18.1%}" for k in keys))
+    return "\n".join(lines)
+
+
+def format_table(results, subset="methods", medians=True):
+    """The accuracy table of ``results[subset]`` as aligned text (one row per method); ``medians=False`` leaves
+    out the median errors, which over failed alignments depend on the last bits of the floats."""
+    header = (f"{'method':<17}{'<0.1 m':>8}{'<0.25 m':>9}{'<0.5 m':>8}"
+              + (f"{'median t':>10}{'median R':>10}" if medians else "") + f"{'AUC@1m':>8}{'n':>5}")
+    lines = [header, "-" * len(header)]
+    for m, row in results[subset].items():
+        if row["n"] == 0:
+            continue
+        lines.append(f"{baselines.label(m):<17}{row['success@0.1']:>8.1%}{row['success@0.25']:>9.1%}"
+                     f"{row['success@0.5']:>8.1%}"
+                     + (f"{row['median_t_m']:>8.3f} m{row['median_r_deg']:>8.2f}°" if medians else "")
+                     + f"{row['auc@1m']:>8.3f}{row['n']:>5}")
+    return "\n".join(lines)
+
+
+def write_outputs(results, out):
+    """``results.json`` and the plots of ``tcref.viz`` in folder ``out``, each written atomically.
+
+    Returns:
+        list of the paths written.
+    """
+    from tcref import viz  # here: matplotlib only when plotting
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [write_json(out / "results.json", results)]
+    for name, figure in viz.benchmark_figures(results).items():
+        paths.append(write_atomically(out / f"{name}.png", lambda tmp: figure.savefig(tmp, format="png", dpi=110)))
+        viz.close(figure)
+    return paths
+
+
+def use_file_backend():
+    """Plot to files only (matplotlib's Agg backend): the command line never opens a window."""
+    import matplotlib
+
+    matplotlib.use("Agg")
