@@ -56,10 +56,11 @@ in ``tcref.warp`` (positive depth, in front of the query camera, inside the quer
 
 **Image gradients** of :math:`F_r` by central differences,
 :math:`\partial_x F(x) = (F(x+1) - F(x-1))/2` (one-sided at the border,
-``torch.gradient``): the residual samples :math:`F_q` bilinearly, whose derivative
-jumps at pixel centres, and the central difference is the mean of the two one-sided
-slopes there, with no half-pixel shift; a smoothing stencil (Sobel) would be the
-gradient of a blurred image the residual never sees.
+``torch.gradient``): :math:`J_u` is the derivative of :math:`F_r` read bilinearly at the
+moved point :math:`\pi_{K_r}(\exp(\delta) p_u)`, whose slope jumps at the pixel centre
+:math:`u` itself, and the central difference is the mean of the two one-sided slopes there,
+with no half-pixel shift; a smoothing stencil (Sobel) would be the gradient of a blurred
+image the iteration never reads.
 
 **Deviation from the paper's pure Gauss-Newton**, for degenerate systems only: the
 solve uses :math:`H + \lambda I` with :math:`\lambda = 10^{-6}\,\mathrm{tr}(H)/6`, which
