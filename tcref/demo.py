@@ -4,7 +4,7 @@ Relocalizes the bundled test pairs (``data_small/``) with every method of
 ``tcref.baselines`` and the three bundled checkpoints (``data_small/models/warmstart.pt``,
 ``ours.pt``, ``ours_vo.pt``), prints the accuracy table, the relative pose error and the relative
 saliency of cars and people, and writes ``results.json`` and the plots to
-``./demo_out/``. It is ``python -m tcref evaluate`` on the bundled data with a
+``./demo_out/``, with the ceiling (every direct method started at the true pose). It is ``python -m tcref evaluate`` on the bundled data with a
 budget of pairs and triplets (``PAIRS``, ``TRIPLETS``, spread evenly over the test set)
 that keeps it under a minute on 2 CPU cores; ``evaluate`` runs them all.
 """
@@ -59,6 +59,8 @@ def main(args):
     print(report.format_table(results))
     print(f"\nPairs with a night frame ({results['night']['identity']['n']}):")
     print(report.format_table(results, "night"))
+    print(f"\nThe ceiling: the direct methods started at the true pose (the bound their alignment puts on them):")
+    print(report.format_ceiling(results))
     failures = {m: n for m, n in results["failures"].items() if n}
     if failures:
         print("\nPnP failures (identity answered): " + ", ".join(f"{m} {n}" for m, n in failures.items()))

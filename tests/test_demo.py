@@ -17,6 +17,8 @@ def test_demo_on_a_few_bundled_pairs(tmp_path, capsys):
     assert list(results["methods"]) == ["identity", "orb_pnp", "sift_pnp", "intensity", "handcrafted", "warmstart",
                                         "ours_vo", "ours"]
     assert (out / "cumulative_accuracy.png").stat().st_size > 10_000
+    assert "started at the true pose" in printed and "truth 0,0,8,4" in printed
+    assert list(results["ceiling"]) == ["intensity", "handcrafted", "warmstart", "ours_vo", "ours"]
 
 
 def test_demo_names_the_missing_checkpoint(tmp_path, monkeypatch, capsys):
