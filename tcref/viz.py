@@ -124,13 +124,17 @@ def figure_relative_pose_error(results, methods=("identity", "ours_vo", "ours"))
     matrices = {m: np.array([[np.nan if v is None else v for v in row] for row in rpe["methods"][m]["matrix"]])
                 for m in methods}
     top = max([np.nanmax(a) for a in matrices.values() if np.isfinite(a).any()] + [1e-3])
-    figure, axes = plt.subplots(1, max(len(methods), 1), figsize=(4.4 * max(len(methods), 1), 4.6), squeeze=False,
-                               layout="constrained")
-    for ax, m in zip(axes[0], methods):
+    columns = min(max(len(methods), 1), 2)  # two matrices a row, so that the cells' text stays readable
+    grid_rows = -(-max(len(methods), 1) // columns)
+    figure, axes = plt.subplots(grid_rows, columns, figsize=(5.4 * columns, 5.0 * grid_rows), squeeze=False,
+                                layout="constrained")
+    for ax in axes.flat[len(methods):]:
+        ax.set_axis_off()
+    for ax, m in zip(axes.flat, methods):
         image = ax.imshow(matrices[m], vmin=0, vmax=top, cmap="magma_r")
         for (i, j), v in np.ndenumerate(matrices[m]):
             if np.isfinite(v):
-                ax.text(j, i, f"{v:.2f}\n{counts[i, j]}", ha="center", va="center", fontsize=6.5, linespacing=1.1,
+                ax.text(j, i, f"{v:.2f}\n{counts[i, j]}", ha="center", va="center", fontsize=9, linespacing=1.1,
                         color="white" if v > 0.6 * top else "black")
         ax.set(xticks=range(len(conditions)), yticks=range(len(conditions)), xlabel="reference condition",
                ylabel="query condition", title=f"{label(m)}: median {rpe['methods'][m]['median_m']:.3f} m")
@@ -138,9 +142,8 @@ def figure_relative_pose_error(results, methods=("identity", "ours_vo", "ours"))
         ax.set_yticklabels(conditions)
         ax.label_outer()
     if methods:
-        figure.colorbar(image, ax=axes[0].tolist(), label="median relative pose error (m)", shrink=0.8)
-    figure.get_layout_engine().set(rect=(0, 0, 1, 0.93))  # room for the title
-    figure.suptitle("Relative pose error per pair of conditions; each cell: the median (m), below it the number of triplets")
+        figure.colorbar(image, ax=axes.ravel().tolist(), label="median relative pose error (m)", shrink=0.8)
+    figure.suptitle("Relative pose error per pair of conditions\neach cell: the median (m), below it the number of triplets")
     return figure
 
 
