@@ -78,8 +78,8 @@ def _frame_key(sequence, frame):
 
 def ceiling_schedules(iterations=baselines.ITERATIONS):
     """The iteration counts of the ceiling: the pyramid as run, then with its coarsest level left out, then
-    its two coarsest (``(16, 12, 8, 4)``, ``(0, 12, 8, 4)``, ``(0, 0, 8, 4)``), coarsest level first."""
-    return [tuple(iterations)] + [(0,) * k + tuple(iterations[k:]) for k in (1, 2)]
+    its two coarsest (``(16, 12, 8, 4)``, ``(0, 12, 8, 4)``, ``(0, 0, 8, 4)``), coarsest level first, without repeats."""
+    return list(dict.fromkeys([tuple(iterations)] + [(0,) * k + tuple(iterations[k:]) for k in (1, 2)]))
 
 
 def schedule_key(iterations):
@@ -87,7 +87,7 @@ def schedule_key(iterations):
     return ",".join(map(str, iterations))
 
 
-def _register(methods, networks, r, q, T_true=None):
+def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATIONS):
     """Every method on a batch: ``{name: (T_q_r (B, 4, 4), failed (B,), scores, saliency_r, saliency_q)}``; with
     ``T_true`` also the ceiling, ``{name: {schedule key: T_q_r}}`` of every direct method started at the truth."""
     out, ceiling = {}, {}
@@ -97,10 +97,10 @@ def _register(methods, networks, r, q, T_true=None):
             continue
         F_r, S_r, F_q, S_q = baselines.direct_pyramids(name, networks, r["rgb"], q["rgb"])
         inputs = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
-        out[name] = baselines.direct_pose(*inputs) + ((S_r, S_q) if name in networks else (None, None))
+        out[name] = baselines.direct_pose(*inputs, iterations=iterations) + ((S_r, S_q) if name in networks else (None, None))
         if T_true is not None:
             ceiling[name] = {schedule_key(s): baselines.direct_pose(*inputs, iterations=s, T_init=T_true.float())[0]
-                             for s in ceiling_schedules()}
+                             for s in ceiling_schedules(iterations)}
     return out, ceiling
 
 
@@ -112,7 +112,7 @@ def evenly_spaced(count, limit):
 
 
 @torch.no_grad()
-def network_accuracy(net, pairs, pair_ids, batch_size=16):
+def network_accuracy(net, pairs, pair_ids, batch_size=16, iterations=baselines.ITERATIONS):
     """``summarize`` (success rates, medians, AUC) of a network on the pairs ``pair_ids`` of a ``PairDataset``,
     with ``ceiling@0.25``: the share within 0.25 m when the pyramid starts at the true pose.
 
@@ -130,7 +130,7 @@ def network_accuracy(net, pairs, pair_ids, batch_size=16):
         inputs = (F_r, S_r, r["depth"].float().to(device), r["K"].float().to(device), F_q, S_q,
                   q["K"].float().to(device))
         for start_pose, errors in ((None, (t_m, r_deg)), (T_true.float().to(device), (ceiling_t_m,))):
-            T = baselines.direct_pose(*inputs, T_init=start_pose)[0]
+            T = baselines.direct_pose(*inputs, iterations=iterations, T_init=start_pose)[0]
             for out, error in zip(errors, pose_errors(T.cpu(), T_true)):
                 out += error.tolist()
     net.train(was_training)
@@ -139,7 +139,7 @@ def network_accuracy(net, pairs, pair_ids, batch_size=16):
 
 
 def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=None, batch_size=16, progress=True,
-                  fallback=None):
+                  fallback=None, iterations=baselines.ITERATIONS):
     """Relocalize the test pairs (and register the test triplets) of ``root`` with every method.
 
     Args:
@@ -153,6 +153,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         fallback: ``{method: (score, threshold)}``: also report ``"<method>+fallback"``, the method answering
             its starting pose (the identity) on the pairs whose ``tcref.confidence`` score is below the
             threshold (pairs only: not in the relative pose error).
+        iterations: Gauss-Newton iterations per level of the direct methods, coarsest first.
 
     Returns:
         the ``results.json`` dict (module docstring).
@@ -185,7 +186,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
                              f"confidence scores, got {m}:{score}")
     errors = {m: {"t_m": [], "r_deg": [], "failed": [], "scores": {}} for m in methods}
     start_errors = {"t_m": [], "r_deg": []}  # of the starting pose, the identity: what a fallback answers
-    ceiling = {m: {schedule_key(s): [] for s in ceiling_schedules()} for m in methods if m in baselines.DIRECT}
+    ceiling = {m: {schedule_key(s): [] for s in ceiling_schedules(iterations)} for m in methods if m in baselines.DIRECT}
     conditions_r, conditions_q, saliency = [], [], {m: {} for m in methods if m in networks}
     done = {m: {} for m in methods}  # (frame key r, frame key q) -> T_q_r of every registration made
     for start in range(0, len(pair_ids), batch_size):
@@ -196,7 +197,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
         for key, error in zip(("t_m", "r_deg"), pose_errors(torch.eye(4, dtype=torch.float64).expand_as(T_true), T_true)):
             start_errors[key] += error.tolist()
-        registered, from_truth = _register(methods, networks, r, q, T_true)
+        registered, from_truth = _register(methods, networks, r, q, T_true, iterations)
         for name, (T, failed, scores, S_r, S_q) in registered.items():
             done[name].update(zip(keys, T))
             t, rot = pose_errors(T, T_true)
@@ -230,7 +231,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
                     wanted[key] = (item[side], item["q"])
         if wanted:
             r, q = _collate([f[0] for f in wanted.values()]), _collate([f[1] for f in wanted.values()])
-            for name, (T, _, _, _, _) in _register(methods, networks, r, q)[0].items():
+            for name, (T, _, _, _, _) in _register(methods, networks, r, q, iterations=iterations)[0].items():
                 done[name].update(zip(wanted, T))
         T_r0_r1 = torch.stack([torch.as_tensor(item["T_r0_r1"], dtype=torch.float64) for item in items])
         T_q_r0 = torch.stack([torch.as_tensor(item["T_q_r0"], dtype=torch.float64) for item in items])
@@ -251,6 +252,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     results = _results(root, methods, errors, conditions_r, conditions_q, saliency,
                        loop, loop_truth, triplet_conditions_r, triplet_conditions_q)
     results.update(_ceiling_and_confidence(errors, ceiling, results["per_pair"]))
+    results["iterations"] = list(iterations)
     results["fallback"] = {f"{m}+fallback": {"score": score, "threshold": threshold}
                            for m, (score, threshold) in fallback.items()}
     return {"test_pairs": len(pairs), "test_triplets": len(triplets), **results}
@@ -340,10 +342,25 @@ def configure_parser(parser):
     parser.add_argument("--batch-size", type=int, default=16, help="pairs per batch (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: %(default)s; the "
                         "tensors are small, and more threads ran slower on a busy 2-core machine)")
+    parser.add_argument("--iterations", default=",".join(map(str, baselines.ITERATIONS)),
+                        help="Gauss-Newton iterations per level of the direct methods, coarsest first (default: "
+                             "%(default)s, the paper's)")
     parser.add_argument("--fallback", nargs="+", default=[], metavar="METHOD:SCORE:THRESHOLD",
                         help="also report METHOD answering the identity where its confidence SCORE (cost, valid, "
                              "levels; inliers for PnP) is below THRESHOLD, e.g. ours:cost:-0.05")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def parse_iterations(text):
+    """``"0,12,8,4"`` -> ``(0, 12, 8, 4)`` (``--iterations``: counts per level, coarsest first)."""
+    try:
+        iterations = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        iterations = ()
+    if len(iterations) != len(baselines.ITERATIONS) or min(iterations) < 0 or not any(iterations):
+        raise ValueError(f"--iterations: expected {len(baselines.ITERATIONS)} counts >= 0, coarsest level first, "
+                         f"not all 0, e.g. 16,12,8,4; got {text!r}")
+    return iterations
 
 
 def parse_fallback(texts):
@@ -378,7 +395,8 @@ def main(args):
     methods = args.methods.split(",") if args.methods else None
     print(floats.describe())
     results = run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets,
-                            args.batch_size, progress=not args.quiet, fallback=parse_fallback(args.fallback))
+                            args.batch_size, progress=not args.quiet, fallback=parse_fallback(args.fallback),
+                            iterations=parse_iterations(args.iterations))
     print(report.format_table(results))
     if results["ceiling"]:
         print(report.format_ceiling(results))

@@ -291,7 +291,7 @@ def train_run(args, device, rank, world, dataset):
         val_ids = evenly_spaced(len(val_pairs), args.val_pairs)
 
         def validation():
-            scores = network_accuracy(net, val_pairs, val_ids)
+            scores = network_accuracy(net, val_pairs, val_ids, iterations=iterations)  # as trained
             return {"val_success@0.25": scores["success@0.25"], "val_median_t_m": scores["median_t_m"],
                     "val_auc@1m": scores["auc@1m"], "val_ceiling@0.25": scores["ceiling@0.25"]}
 

@@ -160,8 +160,19 @@ def test_fallback_answers_the_identity_below_the_threshold(fake_data, capsys):
     assert "METHOD:SCORE:THRESHOLD" in capsys.readouterr().err
 
 
+def test_other_iteration_counts(fake_data, capsys):
+    results = evaluate.run_benchmark(fake_data, {}, methods=["intensity"], max_triplets=0, progress=False,
+                                     iterations=(0, 12, 8, 4))  # three levels
+    assert results["iterations"] == [0, 12, 8, 4] and list(results["ceiling"]["intensity"]) == ["0,12,8,4", "0,0,8,4"]
+    assert results["methods"]["intensity"]["success@0.1"] == 1.0  # exact pairs, from the identity
+    for text in ("16,12,8", "0,0,0,0", "16,12,8,-4"):
+        assert cli.main(["evaluate", "--data", str(fake_data), "--checkpoint", "--iterations", text]) == 2
+        assert "--iterations: expected 4 counts" in capsys.readouterr().err
+
+
 def test_ceiling_schedules_leave_out_the_coarse_levels():
     assert evaluate.ceiling_schedules((16, 12, 8, 4)) == [(16, 12, 8, 4), (0, 12, 8, 4), (0, 0, 8, 4)]
+    assert evaluate.ceiling_schedules((0, 12, 8, 4)) == [(0, 12, 8, 4), (0, 0, 8, 4)]
     assert evaluate.schedule_key((0, 12, 8, 4)) == "0,12,8,4"
 
 
