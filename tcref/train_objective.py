@@ -118,7 +118,8 @@ def backward_unit_triplets(model, batch, loss, lam, iterations, scale, backend="
     out = total_loss(batch["T_r0_r1"], *align_triplet(None, batch, loss, iterations, leaves, backend), lam=lam)
     out["total"].sum().backward()  # into the leaves only
     B = len(out["total"])
-    grads = [x.grad for xs in leaves for x in xs]  # (F B, ., h, w) each, frame-major rows
+    # (F B, ., h, w) each, frame-major rows; a level run with 0 iterations gets no gradient
+    grads = [torch.zeros_like(x) if x.grad is None else x.grad for xs in leaves for x in xs]
     norm = torch.stack([g.reshape(-1, B, g[0].numel()).square().sum((0, 2)) for g in grads]).sum(0).sqrt()  # (B,)
     weight = torch.where(norm > 0, scale / norm, 0.0).repeat(len(grads[0]) // B)  # (F B,); NaN stays NaN
     torch.autograd.backward([x for xs in outputs for x in xs],

@@ -122,3 +122,13 @@ def test_unit_triplet_weight_is_the_mean_of_normalised_per_triplet_gradients(los
     # and it is not the plain mean-loss gradient (the weights differ between triplets)
     plain = torch.cat([g.flatten() for g in torch.autograd.grad(total.sum(), params, retain_graph=True)])
     assert not torch.allclose(unit / unit.norm(), plain / plain.norm(), atol=1e-3)
+
+
+def test_unit_triplet_weight_with_a_level_left_out():
+    """--iterations 0,... leaves a level's outputs without gradient: they count as zero, not as an error."""
+    batch = as_float64(default_collate(PlaneTriplets(2, seed=7).items))
+    torch.manual_seed(0)
+    net = small_net().double().train()
+    backward_unit_triplets(net, batch, "full", 1.0, (0, 2, 2, 2), scale=0.5)
+    grad = torch.cat([p.grad.flatten() for p in net.parameters() if p.grad is not None])
+    assert torch.isfinite(grad).all() and grad.abs().max() > 0
