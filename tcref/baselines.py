@@ -245,5 +245,7 @@ def label(method):
     return NAMES.get(base, base) + (f" + {suffix}" if suffix else "")
 
 
+SCORES = {"orb_pnp": confidence.PNP_SCORES, "sift_pnp": confidence.PNP_SCORES,
+          **{m: confidence.DIRECT_SCORES for m in DIRECT}}  # method -> the confidence scores it gives
 CLASSICAL = {"identity": identity, "orb_pnp": orb_pnp, "sift_pnp": sift_pnp, "intensity": intensity,
              "handcrafted": handcrafted}

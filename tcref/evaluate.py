@@ -180,8 +180,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
 
     fallback = fallback or {}
     for m, (score, _) in fallback.items():
-        scores = confidence.DIRECT_SCORES if m in baselines.DIRECT else confidence.PNP_SCORES if "pnp" in m else ()
-        if m not in methods or score not in scores:
+        if m not in methods or score not in baselines.SCORES.get(m, ()):
             raise ValueError(f"fallback: expected a method that runs ({', '.join(methods)}) and one of its "
                              f"confidence scores, got {m}:{score}")
     errors = {m: {"t_m": [], "r_deg": [], "failed": [], "scores": {}} for m in methods}
