@@ -99,7 +99,8 @@ def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATI
         inputs = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
         out[name] = baselines.direct_pose(*inputs, iterations=iterations) + ((S_r, S_q) if name in networks else (None, None))
         if T_true is not None:
-            ceiling[name] = {schedule_key(s): baselines.direct_pose(*inputs, iterations=s, T_init=T_true.float())[0]
+            ceiling[name] = {schedule_key(s): baselines.direct_pose(*inputs, iterations=s, T_init=T_true.float(),
+                                                                    with_scores=False)[0]
                              for s in ceiling_schedules(iterations)}
     return out, ceiling
 
@@ -130,7 +131,7 @@ def network_accuracy(net, pairs, pair_ids, batch_size=16, iterations=baselines.I
         inputs = (F_r, S_r, r["depth"].float().to(device), r["K"].float().to(device), F_q, S_q,
                   q["K"].float().to(device))
         for start_pose, errors in ((None, (t_m, r_deg)), (T_true.float().to(device), (ceiling_t_m,))):
-            T = baselines.direct_pose(*inputs, iterations=iterations, T_init=start_pose)[0]
+            T = baselines.direct_pose(*inputs, iterations=iterations, T_init=start_pose, with_scores=False)[0]
             for out, error in zip(errors, pose_errors(T.cpu(), T_true)):
                 out += error.tolist()
     net.train(was_training)
