@@ -119,7 +119,8 @@ def save_atomically(obj, path):
 
 
 def configure_parser(parser):
-    parser.add_argument("--data", default="data_small", help="dataset root (default: %(default)s)")
+    parser.add_argument("--data", default="data_small", help="dataset root, or several joined by commas, whose "
+                        "training triplets are pooled (default: %(default)s)")
     parser.add_argument("--out", required=True, help="checkpoint to write, e.g. data_small/models/ours.pt")
     parser.add_argument("--log", help="CSV log of every term per step (default: --out with .csv)")
     parser.add_argument("--recipe", metavar="CHECKPOINT", help="rerun the recipe of this checkpoint, every run of its "
@@ -178,8 +179,6 @@ def _phase_values(text, name, default, loss):
 
 
 def main(args):
-    from tcref.data import TripletDataset
-
     if args.threads:
         torch.set_num_threads(args.threads)
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
@@ -195,7 +194,7 @@ def main(args):
             device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
     try:
-        dataset = TripletDataset(args.data, "train")
+        dataset = training_triplets(args.data)
         if args.recipe:
             return run_chain(args, lambda part: train_run(part, device, rank, world, dataset))
         train_run(args, device, rank, world, dataset)
@@ -203,6 +202,18 @@ def main(args):
     finally:
         if distributed:
             dist.destroy_process_group()
+
+
+def training_triplets(data):
+    """The training triplets of ``data``: one dataset root, or several joined by commas
+    (``"data_small,town11"``), pooled in that order."""
+    from tcref.data import TripletDataset
+
+    roots = [root for root in data.split(",") if root]
+    if not roots:
+        raise ValueError(f"--data: expected a dataset root or several joined by commas, got {data!r}")
+    towns = [TripletDataset(root, "train") for root in roots]
+    return towns[0] if len(towns) == 1 else torch.utils.data.ConcatDataset(towns)
 
 
 def train_run(args, device, rank, world, dataset):

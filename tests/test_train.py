@@ -263,3 +263,14 @@ def test_resume_with_the_steps_done_finishes_the_run_there(tmp_path):
         assert torch.equal(value, finished["model"][key]), key
     with pytest.raises(ValueError, match="finished"):
         run_main(tmp_path, dataset, "--resume", "--steps", "1")  # no optimizer state kept
+
+
+def test_data_pools_the_training_triplets_of_several_towns():
+    """--data A,B trains on A's triplets then B's, each read from its own root."""
+    one = train.training_triplets(str(DATA))
+    both = train.training_triplets(f"{DATA},{DATA}")
+    assert len(both) == 2 * len(one)
+    last, same = both[len(one) + 7], one[7]
+    assert last["sequence_q"] == same["sequence_q"] and torch.equal(last["q"]["rgb"], same["q"]["rgb"])
+    with pytest.raises(ValueError, match="--data: expected a dataset root"):
+        train.training_triplets(",")
