@@ -57,7 +57,7 @@ def test_a_chain_recorded_before_chains_is_incomplete(tmp_path, capsys):
     torch.save(old, tmp_path / "old.pt")
     assert main(["train", "--recipe", str(tmp_path / "old.pt"), "--out", str(tmp_path / "new.pt")]) == 2
     error = capsys.readouterr().err
-    assert "its chain is incomplete: its first run started from 'ours_part1.pt (python -m tcref train" in error
+    assert f"its chain is incomplete: its first run started from {old['train']['recipe']['init']!r}" in error
     assert upgrade(old["train"]["recipe"])["lr"] == (1e-4, 1e-5) and not (tmp_path / "new.pt").exists()
 
 
@@ -65,10 +65,13 @@ def test_part_paths():
     assert part_paths("out/mine.pt", 3) == [Path("out/mine_part1.pt"), Path("out/mine_part2.pt"), Path("out/mine.pt")]
 
 
-BUNDLED_CHAINS = {  # the README's Training commands: (loss, steps, seed, micro_batch, epoch_triplets, triplet_weight)
-    "warmstart.pt": [("warmstart", 169, 0, 2, 0, "loss"), ("warmstart", 165, 0, 2, 0, "loss")],
-    "ours.pt": [("full", 160, 0, 8, 3200, "loss"), ("full", 300, 1, 8, 6400, "unit")],
-    "ours_vo.pt": [("vo", 160, 0, 8, 3200, "loss"), ("vo", 300, 1, 8, 6400, "unit")],
+BUNDLED_CHAINS = {  # the README's Training commands: (loss, steps, seed, micro_batch, epoch_triplets, triplet_weight, lr, lam)
+    "warmstart.pt": [("warmstart", 169, 0, 2, 0, "loss", (1e-3,), None), ("warmstart", 165, 0, 2, 0, "loss", (1e-3,), None)],
+    **{name: [(loss, 160, 0, 8, 3200, "loss", (1e-4, 1e-5), (10.0, 1.0)),
+              (loss, 300, 1, 8, 6400, "unit", (1e-4, 1e-5), (10.0, 1.0)),
+              (loss, 2000, 2, 8, 32000, "unit", (1e-4, 1e-5), (10.0, 1.0)),  # all inside the initialisation epoch
+              (loss, 700, 3, 8, 0, "unit", (1e-5,), (1.0,))]  # the paper's drop
+       for name, loss in (("ours.pt", "full"), ("ours_vo.pt", "vo"))},
 }
 
 
@@ -76,9 +79,7 @@ BUNDLED_CHAINS = {  # the README's Training commands: (loss, steps, seed, micro_
 def test_the_bundled_networks_carry_their_documented_chains(name):
     runs = chain(load(DATA / "models" / name))
     expected = BUNDLED_CHAINS["warmstart.pt"] + (BUNDLED_CHAINS[name] if name != "warmstart.pt" else [])
-    assert [(r["loss"], r["steps"], r["seed"], r["micro_batch"], r["epoch_triplets"], r["triplet_weight"])
-            for r in runs] == expected
+    assert [(r["loss"], r["steps"], r["seed"], r["micro_batch"], r["epoch_triplets"], r["triplet_weight"], r["lr"],
+             r["lam"]) for r in runs] == expected
     assert runs[0]["init"] is None and all(r["init"] for r in runs[1:])
-    for r in runs:
-        assert (r["lr"], r["lam"]) == (((1e-3,), None) if r["loss"] == "warmstart" else ((1e-4, 1e-5), (10.0, 1.0)))
-        assert r["iterations"] == (16, 12, 8, 4) and r["processes"] == 1
+    assert all(r["iterations"] == (16, 12, 8, 4) and r["processes"] == 1 for r in runs)

@@ -1,0 +1,47 @@
+"""The learning curve of the bundled networks on the validation town: learning_curve.json.
+
+Each point is one ``python -m tcref evaluate --data val_town --methods ours,ours_vo
+--max-triplets 0 --checkpoint ...`` of a checkpoint kept while the networks trained (all 240
+validation pairs, the ceiling included), reduced to what notebook 07 plots:
+
+    python data_small/models/validation/learning_curve.py OUT.json TRIPLETS:FILE.json ...
+
+``TRIPLETS`` is how many training triplets the checkpoints evaluated in ``FILE.json`` had
+seen in all (every part of their chain). The evaluations themselves are not bundled (the
+kept checkpoints are not either): the curve is their summary.
+"""
+
+import json
+import sys
+
+METHODS = ("ours", "ours_vo")  # of each evaluation, those it holds
+
+
+def point(triplets, results, method):
+    """What the curve keeps of one network in one evaluation."""
+    saliency = results["relative_saliency_by_method"][method]["mean"]
+    return {"triplets": triplets,
+            "success@0.25": results["methods"][method]["success@0.25"],
+            "auc@1m": results["methods"][method]["auc@1m"],
+            "night_success@0.25": results["night"][method]["success@0.25"],
+            "ceiling": results["ceiling"][method],
+            "car_level3": saliency["car"][3], "person_level3": saliency["person"][3]}
+
+
+def main(out, *sources):
+    curve = {"data": None, "pairs": None, "methods": {}}
+    for source in sources:
+        triplets, path = source.split(":", 1)
+        with open(path) as f:
+            results = json.load(f)
+        curve["data"], curve["pairs"] = results["data"], results["pairs"]
+        for method in (m for m in METHODS if m in results["methods"]):
+            curve["methods"].setdefault(method, []).append(point(int(triplets), results, method))
+    for points in curve["methods"].values():
+        points.sort(key=lambda p: p["triplets"])
+    with open(out, "w") as f:
+        json.dump(curve, f, indent=1)
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:])
