@@ -165,3 +165,29 @@ def test_make_data_is_deterministic_refuses_to_overwrite_and_keeps_models(tmp_pa
     _, mismatch, errors = filecmp.cmpfiles(first, second, [str(f) for f in files], shallow=False)
     assert not mismatch and not errors
     assert sorted(tmp_path.iterdir()) == [first, second]  # no temporary folder left behind
+
+
+def test_make_data_scale_2_renders_the_same_town_at_twice_the_resolution(tmp_path):
+    """``--scale 2``: the same drives (poses), K by the pyramid rule run upwards, and images and
+    SGM depth that, reduced 2x2, agree with the bundled scale's (checked against ``scale_intrinsics``
+    and block means, not against the writer's own arithmetic)."""
+    one, two = tmp_path / "one", tmp_path / "two"
+    writer.generate(one, seed=3, size="tiny", workers=1, progress=False)
+    assert cli(["make-data", "--size", "tiny", "--seed", "3", "--scale", "2", "--workers", "1", "--out", str(two)]) == 0
+    m1, m2 = data.load_manifest(one), data.load_manifest(two)
+    assert m2["image_size"] == [320, 192] and m2["scale"] == 2 and m2["camera"]["sgm_num_disparities"] == 96
+    K1, K2 = (torch.tensor(m["camera"]["K"], dtype=torch.float64) for m in (m1, m2))
+    assert torch.allclose(camera.scale_intrinsics(K2, 1), K1)  # level 1 of the scale-2 pyramid
+    assert "--scale 2" in (two / "README.md").read_text()
+    sequence = m1["sequences"][0]["name"]
+    assert np.array_equal(data.load_poses(one, sequence), data.load_poses(two, sequence))
+    f1, f2 = data.load_frame(one, sequence, 1), data.load_frame(two, sequence, 1)
+    assert f2.rgb.shape == (3, 192, 320) and f2.depth.shape == (1, 192, 320)
+    block = torch.nn.functional.avg_pool2d(f2.rgb[None], 2)[0]
+    assert (block - f1.rgb).abs().mean() < 0.012  # here 0.005; shifted by 2 px 0.026 (noise, finer anti-aliasing)
+    d2 = f2.depth[0].reshape(96, 2, 160, 2).permute(0, 2, 1, 3).reshape(96, 160, 4)
+    both = (d2.min(-1).values > 0) & (f1.depth[0] > 0)
+    relative = (d2.median(-1).values - f1.depth[0])[both].abs() / f1.depth[0][both]
+    assert both.float().mean() > 0.5 and relative.median() < 0.03  # here 0.86 and 1.5%
+    with pytest.raises(ValueError, match="scale"):
+        writer.plan(3, "tiny", scale=0)

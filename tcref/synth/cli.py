@@ -3,6 +3,7 @@
     python -m tcref make-data                               # data_small/ from seed 0 (refuses to overwrite)
     python -m tcref make-data --out data_small --force      # rebuild it in place (keeps models/)
     python -m tcref make-data --size tiny --out /tmp/tiny   # a few frames, for tests
+    python -m tcref make-data --seed 3 --scale 2 --out val_town_x2   # 320x192 images (not bundled)
 
 The same seed gives byte-identical files (on one machine and library versions), with any
 number of ``--workers``.
@@ -22,6 +23,9 @@ def configure_parser(parser):
                         help="replace --out if it is not empty (its models/ folder is kept)")
     parser.add_argument("--size", choices=sorted(writer.SIZES), default="bundled",
                         help="bundled: data_small as shipped; tiny: a few frames, for tests (default bundled)")
+    parser.add_argument("--scale", type=int, default=1,
+                        help="images of SCALE x 160x96, the same town and drives (default 1, the bundled data; "
+                             "2: 320x192, whose pyramid's coarsest level is 40x24)")
     parser.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
 
 
@@ -29,7 +33,8 @@ def main(args):
     """Generate the dataset; returns the exit status."""
     start = time.perf_counter()
     check_output(args.out, "--out", folder=True)
-    manifest = writer.generate(args.out, seed=args.seed, size=args.size, workers=args.workers, force=args.force)
+    manifest = writer.generate(args.out, seed=args.seed, size=args.size, workers=args.workers, force=args.force,
+                               scale=args.scale)
     stats = manifest["statistics"]
     print(f"wrote {stats['frames']} frames, {stats['train_triplets']['count']} train triplets, "
           f"{stats['test_triplets']['count']} test triplets and {stats['test_pairs']['count']} test pairs "

@@ -15,6 +15,7 @@ def render(manifest):
     """README.md text for a dataset described by ``manifest`` (dict)."""
     stats = manifest["statistics"]
     width, height = manifest["image_size"]
+    scale_option = f" --scale {manifest['scale']}" if manifest.get("scale", 1) != 1 else ""
     K = manifest["camera"]["K"]
     towns, sampling = manifest["towns"], manifest["sampling"]
     sequences = manifest["sequences"]
@@ -44,7 +45,7 @@ semi-global matching on a rendered stereo pair, semantic labels and exact camera
 Rebuild it, byte for byte on the same machine and library versions, in a few minutes on two
 cores (`--force` replaces the dataset but keeps `models/`, the trained checkpoints):
 
-    python -m tcref make-data --seed {manifest['seed']} --out data_small --force
+    python -m tcref make-data --seed {manifest['seed']}{scale_option} --out data_small --force
 
 Read it with `tcref.data`: `load_manifest`, `load_frame`, `load_poses`, `load_triplets`,
 `load_pairs`, `TripletDataset`, `PairDataset`. The ground truth between traversals
@@ -88,9 +89,9 @@ intensities of one place differ (day against night most of all), while the geome
         intrinsics.txt         K (3 lines of 3 numbers), the same for every frame
 
 Lines starting with `#` in the triplet and pair files are comments. `manifest.json` holds
-`image_size` [W, H], `sequences` (name, condition, split, frames), the `triplets` and `pairs`
-file names, the `seed`, the `towns`, the `camera`, the `labels`, the `sampling` limits and the
-`statistics` quoted here.
+`image_size` [W, H] (`scale` times 160×96: {manifest.get('scale', 1)} here, `make-data --scale`),
+`sequences` (name, condition, split, frames), the `triplets` and `pairs` file names, the `seed`,
+the `towns`, the `camera`, the `labels`, the `sampling` limits and the `statistics` quoted here.
 
 ## Conventions
 
@@ -100,7 +101,7 @@ file names, the `seed`, the `towns`, the `camera`, the `labels`, the `sampling` 
   so `T_q_r0 = inv(T_w_q) @ T_w_r0` and `T_r0_r1 = inv(T_w_r0) @ T_w_r1`.
 - `K` = [[{K[0][0]:g}, 0, {K[0][2]:g}], [0, {K[1][1]:g}, {K[1][2]:g}], [0, 0, 1]] at {width}×{height}:
   pixel centres at integer coordinates, (x, y) order. Halving it follows
-  `tcref.camera.scale_intrinsics`: f/2, (c + 0.5)/2 - 0.5 (a 4-level pyramid 160×96 ... 20×12).
+  `tcref.camera.scale_intrinsics`: f/2, (c + 0.5)/2 - 0.5 (a 4-level pyramid {width}×{height} ... {width // 8}×{height // 8}).
 - Depth is along the optical axis (z), in metres once loaded; 0 means invalid, never NaN.
 - Labels (Cityscapes ids): road marking 6, road 7, sidewalk 8, building 11, pole 17,
   vegetation 21, sky 23, person 24, car 26. Cityscapes has no road-marking class; 6 is the id
@@ -129,7 +130,7 @@ file names, the `seed`, the `towns`, the `camera`, the `labels`, the `sampling` 
 - **Depth** (`stereo.py`): Gaussian sensor noise is added to both rendered views (8-bit),
   `cv2.StereoSGBM` (3-way, block {manifest['camera']['sgm_block_size']}, {manifest['camera']['sgm_num_disparities']}
   disparities) matches them at {manifest['camera']['supersample']}× the resolution; depths beyond
-  {manifest['camera']['sgm_max_depth_m']:g} m are dropped, and each output pixel takes the mean of its
+  {manifest['camera']['sgm_max_depth_m']:g} m are dropped, and each output pixel takes the lower median of its
   2×2 block only where all four are valid and agree within 5%. The stored RGB is the left view
   (noise included) averaged to {width}×{height}.
 - **Triplets** (`pairs.py`): r1 is 1 or 2 frames from r0 in the same traversal; q is drawn from

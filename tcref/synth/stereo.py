@@ -28,10 +28,10 @@ MAX_DEPTH = 60.0  # m, farther SGM depths (disparity below 1.5 px) count as inva
 CONSISTENCY = 0.05  # a 2x2 block's depths may differ by 5% to make one output pixel
 
 
-def padded(K):
-    """Intrinsics of the view widened by ``PAD`` columns on the left: (3, 3)."""
+def padded(K, pad=PAD):
+    """Intrinsics of the view widened by ``pad`` columns on the left: (3, 3)."""
     K = K.copy()
-    K[0, 2] += PAD
+    K[0, 2] += pad
     return K
 
 
@@ -42,14 +42,16 @@ def sensor(rgb, sigma, rng):
     return np.clip(np.round(noisy * 255), 0, 255).astype(np.uint8)
 
 
-def sgm_depth(left, right, focal):
+def sgm_depth(left, right, focal, num_disparities=NUM_DISPARITIES):
     """Depth (H, W) float64 metres of the left view from a rectified pair of uint8 images.
 
     Args:
         left, right: (H, W, 3) uint8 views of the rig (right camera ``rig.BASELINE`` to the right).
         focal: px, the views' focal length.
+        num_disparities: px searched, a multiple of 16; ``NUM_DISPARITIES`` times the dataset's
+            scale keeps the nearest depth at 1.9 m.
     """
-    matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=NUM_DISPARITIES, blockSize=BLOCK_SIZE,
+    matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disparities, blockSize=BLOCK_SIZE,
                                     P1=8 * 3 * BLOCK_SIZE ** 2, P2=32 * 3 * BLOCK_SIZE ** 2, disp12MaxDiff=1,
                                     uniquenessRatio=5, speckleWindowSize=60, speckleRange=2,
                                     mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)

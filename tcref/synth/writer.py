@@ -72,6 +72,7 @@ class Traversal:
     number: int  # within its split
     town_seed: int
     plan: Split
+    scale: int = 1  # images of scale x rig.WIDTH x rig.HEIGHT
 
 
 def town_seed(seed, split):
@@ -79,11 +80,14 @@ def town_seed(seed, split):
     return seed + (TEST_TOWN_OFFSET if split == "test" else 0)
 
 
-def plan(seed, size):
-    """The traversals of a dataset of ``size`` (a key of :data:`SIZES`) from ``seed``."""
+def plan(seed, size, scale=1):
+    """The traversals of a dataset of ``size`` (a key of :data:`SIZES`) from ``seed``, images at ``scale``."""
     if size not in SIZES:
         raise ValueError(f"size: expected one of {sorted(SIZES)}, got {size!r}")
-    return [Traversal(f"{split}_{number:02d}_{condition}", split, condition, number, town_seed(seed, split), spec)
+    if not isinstance(scale, int) or scale < 1:
+        raise ValueError(f"scale: expected an int >= 1 (images of scale x {rig.WIDTH}x{rig.HEIGHT}), got {scale!r}")
+    return [Traversal(f"{split}_{number:02d}_{condition}", split, condition, number, town_seed(seed, split), spec,
+                      scale)
             for split, spec in SIZES[size].items() for number, condition in enumerate(spec.conditions)]
 
 
@@ -117,16 +121,19 @@ def render_frame(traversal, k):
     condition = CONDITIONS[traversal.condition]
     T_w_c = drive.T_w_c[k]
     scene = render.scene_at(town, condition, movers, drive.time[k], T_w_c, window_phase)
-    s = stereo.SUPERSAMPLE
-    K_fine = stereo.padded(rig.intrinsics(s))
-    width, height = rig.WIDTH * s + stereo.PAD, rig.HEIGHT * s
+    # the stereo pair at SUPERSAMPLE times the output; at a scale above 1 every length in pixels grows with it
+    scale, s = traversal.scale, stereo.SUPERSAMPLE
+    pad = stereo.PAD * scale
+    K_fine = stereo.padded(rig.intrinsics(s * scale), pad)
+    width, height = rig.WIDTH * s * scale + pad, rig.HEIGHT * s * scale
     rng = np.random.default_rng([traversal.town_seed, 2, traversal.number, k])
     left = stereo.sensor(render.render(scene, T_w_c, K_fine, width, height)["rgb"], condition.noise, rng)
     right = stereo.sensor(render.render(scene, rig.right_camera(T_w_c), K_fine, width, height)["rgb"],
                           condition.noise, rng)
-    depth = stereo.reduce_depth(stereo.sgm_depth(left, right, K_fine[0, 0])[:, stereo.PAD:], s)
-    rgb = np.round(render.downsample(left[:, stereo.PAD:].astype(np.float64), s)).astype(np.uint8)
-    centre = render.render(scene, T_w_c, rig.intrinsics(1), rig.WIDTH, rig.HEIGHT, colour=False)
+    disparity_range = stereo.NUM_DISPARITIES * scale
+    depth = stereo.reduce_depth(stereo.sgm_depth(left, right, K_fine[0, 0], disparity_range)[:, pad:], s)
+    rgb = np.round(render.downsample(left[:, pad:].astype(np.float64), s)).astype(np.uint8)
+    centre = render.render(scene, T_w_c, rig.intrinsics(scale), rig.WIDTH * scale, rig.HEIGHT * scale, colour=False)
     depth_true = np.where(centre["depth"] <= MAX_STORED_DEPTH, centre["depth"], 0.0)  # sky (inf) and beyond: 0
     return {"rgb": rgb, "depth": _millimetres(depth), "depth_true": _millimetres(depth_true),
             "labels": centre["labels"], "T_w_c": T_w_c, "errors": _error_histogram(depth, depth_true)}
@@ -175,7 +182,7 @@ def _pool(workers):
                 os.environ[name] = value
 
 
-def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True):
+def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True, scale=1):
     """Render the dataset into the folder ``out``.
 
     Args:
@@ -185,6 +192,8 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True)
         size: ``"bundled"`` (data_small) or ``"tiny"`` (a few frames, for tests).
         workers: processes rendering in parallel (1: render in this process).
         progress: show a tqdm progress bar.
+        scale: images of ``scale`` times 160×96 (the bundled data: 1), the same town and drives;
+            the stereo matcher's disparity range grows with it (the nearest depth stays 1.9 m).
 
     Returns:
         the manifest (dict) that was written.
@@ -196,7 +205,7 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True)
         raise FileExistsError(f"--out {out}: folder is not empty (use --force to replace it)")
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
-    traversals = plan(seed, size)
+    traversals = plan(seed, size, scale)
     _cache.clear()  # build every town anew, as a worker process does
     counts = {t: rig.frame_count(t.plan.route_length, t.plan.spacing) for t in traversals}
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -204,7 +213,7 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True)
     tmp.chmod(0o755)  # mkdtemp makes it private
     try:
         poses, errors = _render_all(tmp, traversals, counts, workers, progress)
-        manifest = _write_index(tmp, seed, size, traversals, poses, errors)
+        manifest = _write_index(tmp, seed, size, scale, traversals, poses, errors)
         if out.exists():
             if (out / KEPT).is_dir():
                 shutil.move(str(out / KEPT), str(tmp / KEPT))
@@ -273,9 +282,9 @@ def _triplet_statistics(triplets, poses, conditions):
             "across_conditions": round(float(across), 3)}
 
 
-def _write_index(folder, seed, size, traversals, poses, errors):
+def _write_index(folder, seed, size, scale, traversals, poses, errors):
     """Poses, intrinsics, triplets, pairs, manifest.json and README.md; returns the manifest."""
-    K = rig.intrinsics(1)
+    K = rig.intrinsics(scale)
     for t in traversals:
         rows = [" ".join(f"{v:.12g}" for v in T.ravel()) for T in poses[t.name]]
         (folder / t.name / "poses.txt").write_text("".join(r + "\n" for r in rows))
@@ -301,10 +310,11 @@ def _write_index(folder, seed, size, traversals, poses, errors):
         "name": "tcref data_small",
         "seed": seed,
         "size": size,
-        "image_size": [rig.WIDTH, rig.HEIGHT],
+        "scale": scale,
+        "image_size": [rig.WIDTH * scale, rig.HEIGHT * scale],
         "depth_scale": DEPTH_SCALE,
         "camera": {"K": K.tolist(), "baseline_m": rig.BASELINE, "height_m": rig.CAMERA_HEIGHT,
-                   "supersample": stereo.SUPERSAMPLE, "sgm_num_disparities": stereo.NUM_DISPARITIES,
+                   "supersample": stereo.SUPERSAMPLE, "sgm_num_disparities": stereo.NUM_DISPARITIES * scale,
                    "sgm_block_size": stereo.BLOCK_SIZE, "sgm_max_depth_m": stereo.MAX_DEPTH},
         "labels": LABELS,
         "conditions": list(CONDITIONS),
