@@ -15,7 +15,8 @@ def render(manifest):
     """README.md text for a dataset described by ``manifest`` (dict)."""
     stats = manifest["statistics"]
     width, height = manifest["image_size"]
-    scale_option = f" --scale {manifest['scale']}" if manifest.get("scale", 1) != 1 else ""
+    scale = manifest.get("scale", 1)  # absent in manifests written before make-data --scale
+    scale_option = f" --scale {scale}" if scale != 1 else ""
     K = manifest["camera"]["K"]
     towns, sampling = manifest["towns"], manifest["sampling"]
     sequences = manifest["sequences"]
@@ -89,7 +90,7 @@ intensities of one place differ (day against night most of all), while the geome
         intrinsics.txt         K (3 lines of 3 numbers), the same for every frame
 
 Lines starting with `#` in the triplet and pair files are comments. `manifest.json` holds
-`image_size` [W, H] (`scale` times 160×96: {manifest.get('scale', 1)} here, `make-data --scale`),
+`image_size` [W, H] (`scale` times 160×96: {scale} here, `make-data --scale`),
 `sequences` (name, condition, split, frames), the `triplets` and `pairs` file names, the `seed`,
 the `towns`, the `camera`, the `labels`, the `sampling` limits and the `statistics` quoted here.
 
