@@ -14,7 +14,9 @@ for the direct methods the final cost, the valid share and the levels' agreement
 - ``orb_pnp``, ``sift_pnp``: OpenCV keypoints in both images, descriptor matching,
   3D points from the reference keypoints and :math:`D_r`, then ``cv2.solvePnPRansac``
   (3D in ``r`` to 2D in ``q`` gives :math:`T_{q,r}` directly). Detector settings for
-  160×96 images are in ``ORB`` and ``SIFT`` below.
+  160×96 images are in ``ORB`` and ``SIFT`` below; those in pixels (ORB's patch and border,
+  RANSAC's reprojection threshold) grow with the image width (:func:`pixel_settings`), so
+  that a ``make-data --scale 2`` town gets the same settings in scene terms.
 - ``intensity``: ``tcref.align.align_pyramid`` on grayscale images (raw intensity, no
   saliency), the same solver, iterations and identity initialisation as the network;
   each image's gain and bias are normalised first (:func:`standardize`).
@@ -50,6 +52,7 @@ SIFT = dict(nfeatures=1000, contrastThreshold=0.005)
 RATIO = 0.8  # Lowe's ratio test for SIFT's nearest neighbours (ORB: cross-checked matches)
 RANSAC = dict(reprojectionError=2.0, iterationsCount=1000, confidence=0.999)  # pixels at 160×96
 MIN_INLIERS = 10  # fewer PnP inliers than this counts as a failure (identity is answered)
+BASE_WIDTH = 160  # the image width that ORB, SIFT and RANSAC above are set for
 INTENSITY_SPREAD = 0.15  # std of the standardized intensity images (their mean is 0.5)
 
 
@@ -63,6 +66,15 @@ def _to_uint8_gray(rgb):
     """``(3, H, W)`` float RGB in [0, 1] → ``(H, W)`` uint8 grayscale for OpenCV."""
     gray = np.tensordot(np.asarray(GRAY), rgb.detach().cpu().double().numpy(), axes=1)
     return np.clip(np.rint(gray * 255), 0, 255).astype(np.uint8)
+
+
+def pixel_settings(width):
+    """``(ORB, RANSAC)`` for images ``width`` pixels wide: the settings above with those in pixels
+    (ORB's ``edgeThreshold`` and ``patchSize``, RANSAC's ``reprojectionError``) times
+    ``width / BASE_WIDTH``; counts and thresholds on intensity stay as they are."""
+    scale = width / BASE_WIDTH
+    orb = {**ORB, "edgeThreshold": round(ORB["edgeThreshold"] * scale), "patchSize": round(ORB["patchSize"] * scale)}
+    return orb, {**RANSAC, "reprojectionError": RANSAC["reprojectionError"] * scale}
 
 
 def _match(detector, gray_r, gray_q):
@@ -99,12 +111,13 @@ def pnp_pose(rgb_r, depth_r, K_r, rgb_q, K_q, detector="orb"):
         ``MIN_INLIERS`` inliers (or too few matches to try); and the number of RANSAC
         inliers (0 where it gave up).
     """
-    make = {"orb": lambda: cv2.ORB_create(**ORB), "sift": lambda: cv2.SIFT_create(**SIFT)}
+    depth = depth_r[0].detach().cpu().double().numpy()  # (H, W)
+    H, W = depth.shape
+    orb, ransac = pixel_settings(W)
+    make = {"orb": lambda: cv2.ORB_create(**orb), "sift": lambda: cv2.SIFT_create(**SIFT)}
     if detector not in make:
         raise ValueError(f"detector: expected 'orb' or 'sift', got {detector!r}")
     uv_r, uv_q = _match(make[detector](), _to_uint8_gray(rgb_r), _to_uint8_gray(rgb_q))
-    depth = depth_r[0].detach().cpu().double().numpy()  # (H, W)
-    H, W = depth.shape
     column, row = np.clip(np.rint(uv_r).astype(int).T, 0, [[W - 1], [H - 1]]) if len(uv_r) else ([], [])
     d = depth[row, column] if len(uv_r) else np.zeros(0)
     keep = d > 0
@@ -115,7 +128,7 @@ def pnp_pose(rgb_r, depth_r, K_r, rgb_q, K_q, detector="orb"):
     p_r = rays * d[keep, None]  # (M, 3) reference-frame points
     cv2.setRNGSeed(0)
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(p_r, uv_q[keep], K_q.detach().cpu().double().numpy(), None,
-                                                 flags=cv2.SOLVEPNP_EPNP, **RANSAC)
+                                                 flags=cv2.SOLVEPNP_EPNP, **ransac)
     if not ok or inliers is None or len(inliers) < MIN_INLIERS:
         return None, 0
     inliers = inliers[:, 0]
