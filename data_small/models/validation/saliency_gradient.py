@@ -3,7 +3,8 @@
 Checks the scale invariance (sum_u S(u) dL/dS(u) = 0 per image and level: a constant factor
 on saliency cancels in delta = H^-1 g), and measures the mean gradient on car/person pixels
 against the rest (positive = gradient descent lowers the saliency there).
-Run from the repository root: python data_small/models/validation/saliency_gradient.py CHECKPOINT [TRIPLETS]"""
+Run from the repository root: python data_small/models/validation/saliency_gradient.py CHECKPOINT [TRIPLETS [TOWN]]
+(TOWN: a make-data folder whose training triplets are used; default data_small)"""
 import sys, torch
 from torch.utils.data import default_collate
 from tcref import train_objective
@@ -13,7 +14,7 @@ from tcref.net import FeatureSaliencyNet
 from tcref.metrics import CLASSES
 torch.set_num_threads(1)
 net = FeatureSaliencyNet.load(sys.argv[1]).train()
-ds = TripletDataset("data_small", "train")
+ds = TripletDataset(sys.argv[3] if len(sys.argv) > 3 else "data_small", "train")
 ids = evenly_spaced(len(ds), int(sys.argv[2]) if len(sys.argv) > 2 else 8)
 batch = default_collate([ds[i] for i in ids])
 kept = {}
