@@ -14,9 +14,10 @@ for the direct methods the final cost, the valid share and the levels' agreement
 - ``orb_pnp``, ``sift_pnp``: OpenCV keypoints in both images, descriptor matching,
   3D points from the reference keypoints and :math:`D_r`, then ``cv2.solvePnPRansac``
   (3D in ``r`` to 2D in ``q`` gives :math:`T_{q,r}` directly). Detector settings for
-  160×96 images are in ``ORB`` and ``SIFT`` below; those in pixels (ORB's patch and border,
-  RANSAC's reprojection threshold) grow with the image width (:func:`pixel_settings`), so
-  that a ``make-data --scale 2`` town gets the same settings in scene terms.
+  160×96 images are in ``ORB`` and ``SIFT`` below; on a ``make-data --scale 2`` town they are
+  kept in pixels, which relocalized more validation pairs than scaling those in pixels with the
+  image (SIFT + PnP 68.3% against 66.2%, ORB + PnP 31.7% against 27.1%; RANSAC at 4 px and
+  ORB's patch and border at 30 px).
 - ``intensity``: ``tcref.align.align_pyramid`` on grayscale images (raw intensity, no
   saliency), the same solver, iterations and identity initialisation as the network;
   each image's gain and bias are normalised first (:func:`standardize`).
@@ -52,7 +53,6 @@ SIFT = dict(nfeatures=1000, contrastThreshold=0.005)
 RATIO = 0.8  # Lowe's ratio test for SIFT's nearest neighbours (ORB: cross-checked matches)
 RANSAC = dict(reprojectionError=2.0, iterationsCount=1000, confidence=0.999)  # pixels at 160×96
 MIN_INLIERS = 10  # fewer PnP inliers than this counts as a failure (identity is answered)
-BASE_WIDTH = 160  # the image width that ORB, SIFT and RANSAC above are set for
 INTENSITY_SPREAD = 0.15  # std of the standardized intensity images (their mean is 0.5)
 
 
@@ -66,15 +66,6 @@ def _to_uint8_gray(rgb):
     """``(3, H, W)`` float RGB in [0, 1] → ``(H, W)`` uint8 grayscale for OpenCV."""
     gray = np.tensordot(np.asarray(GRAY), rgb.detach().cpu().double().numpy(), axes=1)
     return np.clip(np.rint(gray * 255), 0, 255).astype(np.uint8)
-
-
-def pixel_settings(width):
-    """``(ORB, RANSAC)`` for images ``width`` pixels wide: the settings above with those in pixels
-    (ORB's ``edgeThreshold`` and ``patchSize``, RANSAC's ``reprojectionError``) times
-    ``width / BASE_WIDTH``; counts and thresholds on intensity stay as they are."""
-    scale = width / BASE_WIDTH
-    orb = {**ORB, "edgeThreshold": round(ORB["edgeThreshold"] * scale), "patchSize": round(ORB["patchSize"] * scale)}
-    return orb, {**RANSAC, "reprojectionError": RANSAC["reprojectionError"] * scale}
 
 
 def _match(detector, gray_r, gray_q):
@@ -111,13 +102,12 @@ def pnp_pose(rgb_r, depth_r, K_r, rgb_q, K_q, detector="orb"):
         ``MIN_INLIERS`` inliers (or too few matches to try); and the number of RANSAC
         inliers (0 where it gave up).
     """
-    depth = depth_r[0].detach().cpu().double().numpy()  # (H, W)
-    H, W = depth.shape
-    orb, ransac = pixel_settings(W)
-    make = {"orb": lambda: cv2.ORB_create(**orb), "sift": lambda: cv2.SIFT_create(**SIFT)}
+    make = {"orb": lambda: cv2.ORB_create(**ORB), "sift": lambda: cv2.SIFT_create(**SIFT)}
     if detector not in make:
         raise ValueError(f"detector: expected 'orb' or 'sift', got {detector!r}")
     uv_r, uv_q = _match(make[detector](), _to_uint8_gray(rgb_r), _to_uint8_gray(rgb_q))
+    depth = depth_r[0].detach().cpu().double().numpy()  # (H, W)
+    H, W = depth.shape
     column, row = np.clip(np.rint(uv_r).astype(int).T, 0, [[W - 1], [H - 1]]) if len(uv_r) else ([], [])
     d = depth[row, column] if len(uv_r) else np.zeros(0)
     keep = d > 0
@@ -128,7 +118,7 @@ def pnp_pose(rgb_r, depth_r, K_r, rgb_q, K_q, detector="orb"):
     p_r = rays * d[keep, None]  # (M, 3) reference-frame points
     cv2.setRNGSeed(0)
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(p_r, uv_q[keep], K_q.detach().cpu().double().numpy(), None,
-                                                 flags=cv2.SOLVEPNP_EPNP, **ransac)
+                                                 flags=cv2.SOLVEPNP_EPNP, **RANSAC)
     if not ok or inliers is None or len(inliers) < MIN_INLIERS:
         return None, 0
     inliers = inliers[:, 0]

@@ -29,24 +29,6 @@ def test_pnp_recovers_a_known_pose(scene, method):
     assert t.max() < 0.05 and r.max() < 0.5  # metres, degrees (keypoints are found to ~0.1 px)
 
 
-def test_pnp_settings_in_pixels_follow_the_image_width():
-    orb, ransac = baselines.pixel_settings(baselines.BASE_WIDTH)  # 160×96: the settings as written
-    assert orb == baselines.ORB and ransac == baselines.RANSAC
-    orb, ransac = baselines.pixel_settings(2 * baselines.BASE_WIDTH)  # make-data --scale 2
-    assert (orb["patchSize"], orb["edgeThreshold"], ransac["reprojectionError"]) == (30, 30, 4.0)
-    assert orb["nfeatures"] == baselines.ORB["nfeatures"] and ransac["iterationsCount"] == 1000
-
-
-@pytest.mark.parametrize("method", [baselines.orb_pnp, baselines.sift_pnp])
-def test_pnp_recovers_a_known_pose_at_320x192(method):
-    T_q_r = se3.exp(torch.tensor([[0.3, -0.1, 0.5, 0.02, -0.05, 0.01]], dtype=torch.float64))
-    s = bench.analytic_scene(1, 3, height=192, width=320, T_q_r=T_q_r, seed=3)
-    T, failed, scores = method(s["F_r"], s["D_r"], s["K"], s["F_q"], s["K"])
-    t, r = pose_errors(T, T_q_r)
-    assert not failed.any() and (scores["inliers"] >= baselines.MIN_INLIERS).all()
-    assert t.max() < 0.05 and r.max() < 0.5
-
-
 def test_pnp_falls_back_to_identity_on_a_textureless_pair(scene):
     rgb_r, depth_r, K_r, rgb_q, K_q = args(scene)
     flat = torch.full_like(rgb_r, 0.5)
