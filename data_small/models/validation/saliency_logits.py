@@ -16,7 +16,7 @@ LEVEL = 3
 torch.set_num_threads(1)
 pairs = PairDataset(sys.argv[1], "test")
 frames = {}
-for i, (sequence_r, r, sequence_q, q) in enumerate(pairs.pairs):  # every distinct frame once
+for sequence_r, r, sequence_q, q in pairs.pairs:  # every distinct frame once
     for key in ((sequence_r, r), (sequence_q, q)):
         if key not in frames:
             frames[key] = pairs.frame(*key).as_dict()
@@ -30,7 +30,8 @@ for path in sys.argv[2:]:
     net = FeatureSaliencyNet.load(path)
     with torch.no_grad():
         S = [torch.cat(s) for s in zip(*[net(x)[1] for x in rgb.split(32)])]
-    z = torch.logit(S[LEVEL].double())  # (B, 1, h, w): the head's output (|z| < 10 here, no saturation in float)
+    z = torch.logit(S[LEVEL].double())  # (B, 1, h, w): the head's output (on the validation town
+    # |z| <= 6.1 for every network of saliency_logits.txt, where this matches the head's output to 3e-5)
     mean_z = lambda w: float((z[:, 0] * w).sum() / w.sum())
     ratio = relative_saliency(S, labels, ids)[:, :, LEVEL]
     centred = list(S)
