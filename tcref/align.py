@@ -89,6 +89,23 @@ backward pass is not itself differentiable, and says so.
 **Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting
 from the last estimate of the coarser one; intrinsics from
 ``tcref.camera.scale_intrinsics``, depth from :func:`depth_pyramid`.
+
+**The guard** (``align_pyramid(..., guard=True)``; a deviation from the paper, off by default).
+A coarse level's cost has its own minima, and from any start the pyramid's two coarsest levels
+(40×24 and 20×12 px at 160×96) walk to them: started *at the truth*, the bundled network keeps
+only 60% of the validation pairs within 0.25 m, about what it reaches from the identity. The
+guard keeps level :math:`l`'s result :math:`T'` (for :math:`l \geq 1`) only where it does not
+raise the cost per valid pixel at the next finer level,
+
+.. math::
+    \bar E_{l-1}(T') \leq \bar E_{l-1}(T), \qquad
+    \bar E_l(T) = E_l(T) / |V_l(T)|,
+
+with :math:`T` the pose the level started from (:func:`mean_cost`); elsewhere the level stays at
+:math:`T`. Per valid pixel, because a pose that moves the reference out of view lowers the sum.
+With it the truth stays put (91% of the validation pairs), a start near the truth is kept
+(75% from a quarter of the way to the identity, against 61%), and from the identity it gives
+the same (55%, one pair fewer); measured in ``data_small/models/validation/guarded_pyramid.txt``.
 """
 
 import torch
@@ -284,7 +301,7 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
 
 
 def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16, 12, 8, 4),
-                  gamma=GAMMA, backend="auto"):
+                  gamma=GAMMA, backend="auto", guard=False):
     r"""Coarse-to-fine registration over the feature pyramid (paper §4: 16, 12, 8, 4 iterations).
 
     Runs :func:`align` on levels ``L-1, ..., 0``, each starting from the last pose of the
@@ -300,6 +317,10 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
         iterations: ``L`` iteration counts, **coarsest level first**.
         gamma: Huber threshold, in feature units.
         backend: as :func:`align`.
+        guard: keep a level's result only where it does not raise :func:`mean_cost` at the next
+            finer level (module docstring); where it would, that level's iterates all equal the
+            pose it started from. The choice is not differentiated (gradients flow through the
+            kept pose).
 
     Returns:
         list of ``sum(iterations)`` poses ``T_q_r`` ``(B, 4, 4)``, coarsest level first.
@@ -316,11 +337,36 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
         if depths[level].shape[-2:] != F_r[level].shape[-2:]:
             raise ValueError(f"F_r[{level}]: expected size {tuple(depths[level].shape[-2:])} "
                              f"(D_r halved {level} times), got {tuple(F_r[level].shape[-2:])}")
-        iterates += align(F_r[level], S_r[level], depths[level], camera.scale_intrinsics(K_r, level),
-                          F_q[level], S_q[level], camera.scale_intrinsics(K_q, level),
-                          T_init=iterates[-1] if iterates else T_init,
-                          iterations=iterations[levels - 1 - level], gamma=gamma, backend=backend)
+        start = iterates[-1] if iterates else T_init
+        steps = align(F_r[level], S_r[level], depths[level], camera.scale_intrinsics(K_r, level),
+                      F_q[level], S_q[level], camera.scale_intrinsics(K_q, level), T_init=start,
+                      iterations=iterations[levels - 1 - level], gamma=gamma, backend=backend)
+        if guard and level > 0 and steps:
+            finer = (F_r[level - 1], S_r[level - 1], depths[level - 1], camera.scale_intrinsics(K_r, level - 1),
+                     F_q[level - 1], S_q[level - 1], camera.scale_intrinsics(K_q, level - 1))
+            if start is None:
+                start = torch.eye(4, dtype=steps[-1].dtype, device=steps[-1].device).expand_as(steps[-1])
+            with torch.no_grad():
+                keep = mean_cost(*finer, steps[-1], gamma)[0] <= mean_cost(*finer, start, gamma)[0]  # (B,)
+            steps = [torch.where(keep[:, None, None], T, start.to(T.dtype)) for T in steps]
+        iterates += steps
     return iterates
+
+
+def mean_cost(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):
+    r"""The cost of Eq. (photometric-error) per valid pixel, :math:`E(T) / |V(T)|`, and :math:`|V(T)|`.
+
+    Args:
+        as :func:`photometric_error`.
+
+    Returns:
+        mean: ``(B,)``, ``inf`` where no pixel is valid. count: ``(B,)`` valid reference pixels
+        (positive depth, in front of the query, inside it; ``tcref.warp.warp_coords``).
+    """
+    cost, _, _ = photometric_error(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma)
+    _, valid = warp.warp_coords(D_r, K_r.to(T_q_r.dtype), K_q.to(T_q_r.dtype), T_q_r)  # (B, 1, H, W)
+    count = valid.flatten(1).sum(1)  # (B,)
+    return torch.where(count > 0, cost / count.clamp(min=1), torch.inf), count
 
 
 def photometric_error(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):

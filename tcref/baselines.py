@@ -167,10 +167,13 @@ def standardize(image):
     return 0.5 + INTENSITY_SPREAD * (image - mean) / std
 
 
-def direct_pose(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, iterations=ITERATIONS, T_init=None, with_scores=True):
-    """``align_pyramid`` of two feature pyramids from ``T_init`` (``None``: the identity), as a method's
-    ``(T_q_r float64, failed, scores)`` (``tcref.confidence.alignment_confidence``; ``{}`` without scores)."""
-    iterates = align.align_pyramid(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, T_init=T_init, iterations=iterations)
+def direct_pose(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, iterations=ITERATIONS, T_init=None, with_scores=True,
+                guard=False):
+    """``align_pyramid`` of two feature pyramids from ``T_init`` (``None``: the identity), with or without its
+    ``guard``, as a method's ``(T_q_r float64, failed, scores)`` (``tcref.confidence.alignment_confidence``; ``{}``
+    without scores)."""
+    iterates = align.align_pyramid(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, T_init=T_init, iterations=iterations,
+                                   guard=guard)
     scores = {}
     if with_scores:
         scores = confidence.alignment_confidence(F_r[0], None if S_r is None else S_r[0], depth_r, K_r, F_q[0],

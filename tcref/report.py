@@ -14,7 +14,8 @@ def format_ceiling(results):
     """The ceiling as aligned text: within 0.25 m from the identity, then from the truth per schedule."""
     keys = list(next(iter(results["ceiling"].values()), {}))
     header = f"{'method':<17}{'identity':>10}" + "".join(f"{'truth ' + k:>18}" for k in keys)
-    lines = ["within 0.25 m, started at", header, "-" * len(header)]
+    lines = ["within 0.25 m, started at" + (" (the pyramid guarded)" if results.get("guard") else ""), header,
+             "-" * len(header)]
     for m, row in results["ceiling"].items():
         lines.append(f"{baselines.label(m):<17}{results['methods'][m]['success@0.25']:>10.1%}"
                      + "".join(f"{row[k]:>18.1%}" for k in keys))

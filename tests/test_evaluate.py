@@ -170,6 +170,15 @@ def test_other_iteration_counts(fake_data, capsys):
         assert "--iterations: expected 4 counts" in capsys.readouterr().err
 
 
+def test_guarded_pyramid(fake_data, tmp_path):
+    results = evaluate.run_benchmark(fake_data, {}, methods=["intensity"], max_triplets=0, progress=False, guard=True)
+    assert results["guard"] is True and results["methods"]["intensity"]["success@0.1"] == 1.0  # exact pairs
+    assert report.format_ceiling(results).startswith("within 0.25 m, started at (the pyramid guarded)")
+    assert cli.main(["evaluate", "--data", str(fake_data), "--checkpoint", "--methods", "intensity", "--guard",
+                     "--max-triplets", "0", "--quiet", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "results.json").read_text())["guard"] is True
+
+
 def test_ceiling_schedules_leave_out_the_coarse_levels():
     assert evaluate.ceiling_schedules((16, 12, 8, 4)) == [(16, 12, 8, 4), (0, 12, 8, 4), (0, 0, 8, 4)]
     assert evaluate.ceiling_schedules((0, 12, 8, 4)) == [(0, 12, 8, 4), (0, 0, 8, 4)]
