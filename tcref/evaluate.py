@@ -21,7 +21,7 @@ and collects them.
 - ``confidence`` {method: {score: {"separation", "coverage"}}}: how well each confidence score of
   ``tcref.confidence`` tells the pairs within 0.25 m from the rest, and success among the accepted
   pairs as the accepted share grows;
-- ``iterations``, ``guard``, ``fallback``: how the direct methods ran (``--iterations``, ``--guard``, ``--fallback``);
+- ``iterations``, ``guard``, ``starts`` (1, or 9 with ``--multistart``), ``fallback``: how the direct methods ran;
 - ``per_pair`` and ``per_triplet``: the errors (and ``scores``, ``ceiling_t_m``) of every pair and triplet.
 """
 
@@ -88,10 +88,11 @@ def schedule_key(iterations):
     return ",".join(map(str, iterations))
 
 
-def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATIONS, guard=False):
+def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATIONS, guard=False, starts=None):
     """Every method on a batch: ``{name: (T_q_r (B, 4, 4), failed (B,), scores, saliency_r, saliency_q)}``; with
     ``T_true`` also the ceiling, ``{name: {schedule key: T_q_r}}`` of every direct method started at the truth.
-    ``guard``: the direct methods run ``align_pyramid`` with its guard."""
+    ``guard``: the direct methods run ``align_pyramid`` with its guard; ``starts`` ``(K, 4, 4)``: from these
+    (``tcref.align.align_from_starts``) instead of the identity (the ceiling starts at the truth alone)."""
     out, ceiling = {}, {}
     for name in methods:
         if name not in baselines.DIRECT:
@@ -99,7 +100,7 @@ def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATI
             continue
         F_r, S_r, F_q, S_q = baselines.direct_pyramids(name, networks, r["rgb"], q["rgb"])
         inputs = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
-        out[name] = baselines.direct_pose(*inputs, iterations=iterations, guard=guard) + (
+        out[name] = baselines.direct_pose(*inputs, iterations=iterations, guard=guard, starts=starts) + (
             (S_r, S_q) if name in networks else (None, None))
         if T_true is not None:
             ceiling[name] = {schedule_key(s): baselines.direct_pose(*inputs, iterations=s, T_init=T_true.float(),
@@ -143,7 +144,7 @@ def network_accuracy(net, pairs, pair_ids, batch_size=16, iterations=baselines.I
 
 
 def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=None, batch_size=16, progress=True,
-                  fallback=None, iterations=baselines.ITERATIONS, guard=False):
+                  fallback=None, iterations=baselines.ITERATIONS, guard=False, multistart=False):
     """Relocalize the test pairs (and register the test triplets) of ``root`` with every method.
 
     Args:
@@ -160,6 +161,9 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         iterations: Gauss-Newton iterations per level of the direct methods, coarsest first.
         guard: run the direct methods' pyramid with its guard (``tcref.align``; from the identity and in the
             ceiling), a deviation from the paper.
+        multistart: start the direct methods from the poses of ``tcref.baselines.START_GRID`` and keep each
+            pair's end of lowest cost per valid pixel (``tcref.align.align_from_starts``), a deviation from
+            the paper; the ceiling still starts at the truth alone.
 
     Returns:
         the ``results.json`` dict (module docstring).
@@ -185,6 +189,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     bar = tqdm(total=len(pair_ids) + len(triplet_ids), unit="pair", disable=not progress, desc="relocalizing")
 
     fallback = fallback or {}
+    starts = baselines.START_GRID if multistart else None
     for m, (score, _) in fallback.items():
         if m not in methods or score not in baselines.SCORES.get(m, ()):
             raise ValueError(f"fallback: expected a method that runs ({', '.join(methods)}) and one of its "
@@ -202,7 +207,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
         for key, error in zip(("t_m", "r_deg"), pose_errors(torch.eye(4, dtype=torch.float64).expand_as(T_true), T_true)):
             start_errors[key] += error.tolist()
-        registered, from_truth = _register(methods, networks, r, q, T_true, iterations, guard)
+        registered, from_truth = _register(methods, networks, r, q, T_true, iterations, guard, starts)
         for name, (T, failed, scores, S_r, S_q) in registered.items():
             done[name].update(zip(keys, T))
             t, rot = pose_errors(T, T_true)
@@ -236,7 +241,8 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
                     wanted[key] = (item[side], item["q"])
         if wanted:
             r, q = _collate([f[0] for f in wanted.values()]), _collate([f[1] for f in wanted.values()])
-            for name, (T, _, _, _, _) in _register(methods, networks, r, q, iterations=iterations, guard=guard)[0].items():
+            for name, (T, _, _, _, _) in _register(methods, networks, r, q, iterations=iterations, guard=guard,
+                                                   starts=starts)[0].items():
                 done[name].update(zip(wanted, T))
         T_r0_r1 = torch.stack([torch.as_tensor(item["T_r0_r1"], dtype=torch.float64) for item in items])
         T_q_r0 = torch.stack([torch.as_tensor(item["T_q_r0"], dtype=torch.float64) for item in items])
@@ -259,6 +265,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     results.update(_ceiling_and_confidence(errors, ceiling, results["per_pair"]))
     results["iterations"] = list(iterations)
     results["guard"] = guard
+    results["starts"] = len(starts) if multistart else 1
     results["fallback"] = {f"{m}+fallback": {"score": score, "threshold": threshold}
                            for m, (score, threshold) in fallback.items()}
     return {"test_pairs": len(pairs), "test_triplets": len(triplets), **results}
@@ -354,6 +361,10 @@ def configure_parser(parser):
     parser.add_argument("--guard", action="store_true",
                         help="run the direct methods' pyramid with its guard (a level's result kept only where it "
                              "does not raise the next finer level's cost per valid pixel; tcref.align)")
+    parser.add_argument("--multistart", action="store_true",
+                        help="start the direct methods from the 9 poses of tcref.baselines.START_GRID (the identity "
+                             "and offsets across and along the road) and keep the end of lowest cost per valid "
+                             "pixel; with --guard, as measured")
     parser.add_argument("--fallback", nargs="+", default=[], metavar="METHOD:SCORE:THRESHOLD",
                         help="also report METHOD answering the identity where its confidence SCORE (cost, valid, "
                              "levels; inliers for PnP) is below THRESHOLD, e.g. ours:cost:-0.05")
@@ -405,7 +416,8 @@ def main(args):
     print(floats.describe())
     results = run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets,
                             args.batch_size, progress=not args.quiet, fallback=parse_fallback(args.fallback),
-                            iterations=parse_iterations(args.iterations), guard=args.guard)
+                            iterations=parse_iterations(args.iterations), guard=args.guard,
+                            multistart=args.multistart)
     print(report.format_table(results))
     if results["ceiling"]:
         print(report.format_ceiling(results))

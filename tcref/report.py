@@ -13,7 +13,9 @@ from tcref.files import write_atomically, write_json
 def format_ceiling(results):
     """The ceiling as aligned text: within 0.25 m from the identity, then from the truth per schedule."""
     keys = list(next(iter(results["ceiling"].values()), {}))
-    header = f"{'method':<17}{'identity':>10}" + "".join(f"{'truth ' + k:>18}" for k in keys)
+    starts = results.get("starts", 1)
+    header = f"{'method':<17}{'identity' if starts == 1 else f'{starts} starts':>10}" + "".join(
+        f"{'truth ' + k:>18}" for k in keys)
     lines = ["within 0.25 m, started at" + (" (the pyramid guarded)" if results.get("guard") else ""), header,
              "-" * len(header)]
     for m, row in results["ceiling"].items():

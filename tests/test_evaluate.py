@@ -179,6 +179,14 @@ def test_guarded_pyramid(fake_data, tmp_path):
     assert json.loads((tmp_path / "results.json").read_text())["guard"] is True
 
 
+def test_several_starts(fake_data):
+    results = evaluate.run_benchmark(fake_data, {}, methods=["intensity"], max_triplets=0, progress=False,
+                                     guard=True, multistart=True)
+    assert results["starts"] == 9 and results["methods"]["intensity"]["success@0.1"] == 1.0  # exact pairs
+    assert "9 starts" in report.format_ceiling(results).splitlines()[1]
+    assert evaluate.run_benchmark(fake_data, {}, methods=["intensity"], max_triplets=0, progress=False)["starts"] == 1
+
+
 def test_ceiling_schedules_leave_out_the_coarse_levels():
     assert evaluate.ceiling_schedules((16, 12, 8, 4)) == [(16, 12, 8, 4), (0, 12, 8, 4), (0, 0, 8, 4)]
     assert evaluate.ceiling_schedules((0, 12, 8, 4)) == [(0, 12, 8, 4), (0, 0, 8, 4)]
