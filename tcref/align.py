@@ -396,8 +396,7 @@ def mean_cost(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):
         mean: ``(B,)``, ``inf`` where no pixel is valid. count: ``(B,)`` valid reference pixels
         (positive depth, in front of the query, inside it; ``tcref.warp.warp_coords``).
     """
-    cost, _, _ = photometric_error(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma)
-    _, valid = warp.warp_coords(D_r, K_r.to(T_q_r.dtype), K_q.to(T_q_r.dtype), T_q_r)  # (B, 1, H, W)
+    cost, _, _, valid = _photometric_terms(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma)
     count = valid.flatten(1).sum(1)  # (B,)
     return torch.where(count > 0, cost / count.clamp(min=1), torch.inf), count
 
@@ -417,6 +416,12 @@ def photometric_error(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):
         residual: ``(B, C, H, W)`` :math:`F_q(u') - F_r(u)`, 0 where invalid.
         weight: ``(B, 1, H, W)`` the solver's :math:`w_u` (saliency × Huber weight, 0 where invalid).
     """
+    cost, residual, weight, _ = _photometric_terms(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma)
+    return cost, residual, weight
+
+
+def _photometric_terms(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma):
+    """:func:`photometric_error`'s cost, residual and weight, and the valid mask ``(B, 1, H, W)`` they used."""
     F_q, S_r, S_q, D_r, K_r, K_q, T_q_r = _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r)
     C = F_r.shape[1]
     uv, valid = warp.warp_coords(D_r, K_r, K_q, T_q_r)  # (B, H, W, 2), (B, 1, H, W)
@@ -424,4 +429,4 @@ def photometric_error(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):
     residual = torch.where(valid, sampled[:, :C] - F_r, 0.0)  # (B, C, H, W)
     cost, weight = huber(residual, gamma)  # (B, 1, H, W) each
     saliency = torch.where(valid, S_r * sampled[:, C:], 0.0)  # (B, 1, H, W)
-    return (saliency * cost).sum((1, 2, 3)), residual, saliency * weight
+    return (saliency * cost).sum((1, 2, 3)), residual, saliency * weight, valid

@@ -10,6 +10,9 @@ runs them in order, prints each result and writes all of them to ``--out``
   ``tcref.align``), timed in the same run (interleaved), and their ratio.
 - ``registration_backward``: median milliseconds of a forward + backward pass of one
   pyramid registration with respect to all features and saliency (the training cost).
+- ``guard_and_starts``: ms per registration of ``align_pyramid`` plain, with its guard, and
+  :func:`tcref.align.align_from_starts` from the 9 starts of ``tcref.baselines.START_GRID`` with the
+  guard (B = 8, C = 16), interleaved, and their ratios to the plain pyramid.
 - ``training``: training triplets/s (:func:`training_throughput`), full and VO loss, next to
   the same step with the solver's ``backend="reference"``, and their ratio.
 
@@ -232,9 +235,37 @@ def measure_training(args):
     return rows
 
 
+def measure_guard_and_starts(args):
+    """ms per registration (B = 8, C = 16) of the plain pyramid, the guarded one and 9 guarded starts, interleaved."""
+    from tcref.baselines import START_GRID  # here: the baselines need OpenCV, the other measurements do not
+    rows = []
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        inputs, _ = _pyramid_inputs(8, 16)
+        runs = {"plain": lambda: align.align_pyramid(*inputs),
+                "guarded": lambda: align.align_pyramid(*inputs, guard=True),
+                "9_starts_guarded": lambda: align.align_from_starts(*inputs, START_GRID, guard=True)}
+        times = {name: [] for name in runs}
+        with torch.no_grad():
+            for run in runs.values():  # warm-up
+                run()
+            for repeat in range(args.baseline_repeats):
+                for name, run in runs.items():
+                    times[name].append(_milliseconds(run) / 8)
+        ms = {name: statistics.median(t) for name, t in times.items()}
+        rows.append(dict(threads=threads, batch=8, channels=16, **{f"{k}_ms_per_registration": round(v, 3) for k, v in ms.items()},
+                         guarded_over_plain=round(ms["guarded"] / ms["plain"], 2),
+                         starts_over_plain=round(ms["9_starts_guarded"] / ms["plain"], 2)))
+        print(f"guard, starts threads={threads} B=8 C=16: plain {ms['plain']:.2f} ms, guarded {ms['guarded']:.2f} ms "
+              f"({ms['guarded'] / ms['plain']:.2f}x), 9 starts guarded {ms['9_starts_guarded']:.2f} ms "
+              f"({ms['9_starts_guarded'] / ms['plain']:.1f}x)", flush=True)
+    return rows
+
+
 MEASUREMENTS = {  # name -> function(args) -> JSON-serialisable result; run in this order
     "registration": measure_registration,
     "registration_backward": measure_registration_backward,
+    "guard_and_starts": measure_guard_and_starts,
     "training": measure_training,
 }
 
