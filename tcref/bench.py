@@ -138,6 +138,35 @@ def _milliseconds(function):
     return 1e3 * (time.perf_counter() - start)
 
 
+def measure_guard_and_starts(args):
+    """ms per registration (B = 8, C = 16) of the plain pyramid, the guarded one and 9 guarded starts, interleaved,
+    at each thread count."""
+    return [_guard_and_starts(args, threads) for threads in args.threads]
+
+
+def _guard_and_starts(args, threads):
+    from tcref.baselines import START_GRID  # here: the baselines need OpenCV, the other measurements do not
+    torch.set_num_threads(threads)
+    inputs, _ = _pyramid_inputs(8, 16)
+    runs = {"plain": lambda: align.align_pyramid(*inputs),
+            "guarded": lambda: align.align_pyramid(*inputs, guard=True),
+            "9_starts_guarded": lambda: align.align_from_starts(*inputs, START_GRID, guard=True)}
+    times = {name: [] for name in runs}
+    with torch.no_grad():
+        for run in runs.values():  # warm-up
+            run()
+        for _ in range(args.baseline_repeats):
+            for name, run in runs.items():
+                times[name].append(_milliseconds(run) / 8)
+    ms = {name: statistics.median(t) for name, t in times.items()}
+    print(f"guard, starts threads={threads} B=8 C=16: plain {ms['plain']:.2f} ms, guarded {ms['guarded']:.2f} ms "
+          f"({ms['guarded'] / ms['plain']:.2f}x), 9 starts guarded {ms['9_starts_guarded']:.2f} ms "
+          f"({ms['9_starts_guarded'] / ms['plain']:.1f}x)", flush=True)
+    return dict(threads=threads, batch=8, channels=16, **{f"{k}_ms_per_registration": round(v, 3) for k, v in ms.items()},
+                guarded_over_plain=round(ms["guarded"] / ms["plain"], 2),
+                starts_over_plain=round(ms["9_starts_guarded"] / ms["plain"], 2))
+
+
 def measure_registration(args):
     """ms per registration, ``align_pyramid`` with ``backend="compiled"`` vs ``"reference"``, interleaved."""
     rows = []
@@ -232,33 +261,6 @@ def measure_training(args):
                              speedup=round(rate / rate_plain, 2)))
             print(f"training      threads={threads} loss={loss:4s}: {rate:6.2f} triplets/s "
                   f"(reference {rate_plain:6.2f}, {rate / rate_plain:.1f}x)", flush=True)
-    return rows
-
-
-def measure_guard_and_starts(args):
-    """ms per registration (B = 8, C = 16) of the plain pyramid, the guarded one and 9 guarded starts, interleaved."""
-    from tcref.baselines import START_GRID  # here: the baselines need OpenCV, the other measurements do not
-    rows = []
-    for threads in args.threads:
-        torch.set_num_threads(threads)
-        inputs, _ = _pyramid_inputs(8, 16)
-        runs = {"plain": lambda: align.align_pyramid(*inputs),
-                "guarded": lambda: align.align_pyramid(*inputs, guard=True),
-                "9_starts_guarded": lambda: align.align_from_starts(*inputs, START_GRID, guard=True)}
-        times = {name: [] for name in runs}
-        with torch.no_grad():
-            for run in runs.values():  # warm-up
-                run()
-            for repeat in range(args.baseline_repeats):
-                for name, run in runs.items():
-                    times[name].append(_milliseconds(run) / 8)
-        ms = {name: statistics.median(t) for name, t in times.items()}
-        rows.append(dict(threads=threads, batch=8, channels=16, **{f"{k}_ms_per_registration": round(v, 3) for k, v in ms.items()},
-                         guarded_over_plain=round(ms["guarded"] / ms["plain"], 2),
-                         starts_over_plain=round(ms["9_starts_guarded"] / ms["plain"], 2)))
-        print(f"guard, starts threads={threads} B=8 C=16: plain {ms['plain']:.2f} ms, guarded {ms['guarded']:.2f} ms "
-              f"({ms['guarded'] / ms['plain']:.2f}x), 9 starts guarded {ms['9_starts_guarded']:.2f} ms "
-              f"({ms['9_starts_guarded'] / ms['plain']:.1f}x)", flush=True)
     return rows
 
 
