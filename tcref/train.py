@@ -19,7 +19,11 @@ start's regression onto hand-made features (``warmstart``, ``tcref.warmstart``, 
   with ``set_epoch(pass)``), so the schedule's epoch need not be a data pass;
 - ``--init CHECKPOINT`` starts from a trained network's weights with a fresh optimizer
   (fine-tuning, e.g. Ours from the warm start) instead of random ones, and
-  ``--epoch-triplets 0`` leaves out the initialisation epoch.
+  ``--epoch-triplets 0`` leaves out the initialisation epoch;
+- ``--coarse-saliency-lr K`` steps the saliency heads of the two coarsest levels at K times
+  the learning rate (default 1, the paper's; :func:`parameter_groups`). A deviation: the
+  paper reports that the coarse saliency learns to down-weight cars and people, and on our
+  short schedule it did so only at K = 100 (``data_small/models/README.md``).
 
 **Recipes.** Each checkpoint records its run's settings and the chain of runs its weights
 came from (``tcref.train_recipe``); ``--recipe CHECKPOINT`` reruns that chain.
@@ -51,12 +55,13 @@ from tqdm import tqdm
 
 from tcref import warmstart
 from tcref.files import check_output, read_checkpoint, write_atomically
-from tcref.net import CHECKPOINT_KIND, SMALL_WIDTHS, FeatureSaliencyNet
+from tcref.net import CHECKPOINT_KIND, LEVELS, SMALL_WIDTHS, FeatureSaliencyNet
 from tcref.train_objective import ITERATIONS, backward_triplets
 from tcref.train_recipe import chain, differences, read_training, run_chain
 from tcref.train_step import optimizer_step
 
 EFFECTIVE_BATCH = 16  # triplets per optimizer step (paper: gradient accumulation)
+COARSE_SALIENCY = tuple(f"saliency_heads.{level}." for level in (LEVELS - 2, LEVELS - 1))  # --coarse-saliency-lr
 LR_INIT, LAMBDA_INIT = 1e-4, 10.0  # the first ("initialisation") epoch
 LR, LAMBDA = 1e-5, 1.0  # afterwards
 LOG_FIELDS = ["step", "epoch", "lr", "lam", "total", "consistency_r0", "consistency_r1", "accuracy",
@@ -94,6 +99,14 @@ def schedule(step, steps_per_epoch, lr=(LR_INIT, LR), lam=(LAMBDA_INIT, LAMBDA))
             raise ValueError(f"{name}: expected the phases' values, a tuple of numbers, got {values!r}")
     phase = 0 if step < steps_per_epoch else -1
     return lr[phase], None if lam is None else lam[phase]
+
+
+def parameter_groups(net, coarse_saliency_lr):
+    """Adam's parameter groups: every parameter of ``net`` at the schedule's learning rate times its
+    group's ``lr_scale``, 1 but for the saliency heads of the two coarsest levels (``coarse_saliency_lr``)."""
+    named = [(name, p) for name, p in net.named_parameters() if p.requires_grad]
+    return [{"params": [p for name, p in named if not name.startswith(COARSE_SALIENCY)], "lr_scale": 1.0},
+            {"params": [p for name, p in named if name.startswith(COARSE_SALIENCY)], "lr_scale": coarse_saliency_lr}]
 
 
 def stream_indices(sampler, start, count):
@@ -136,6 +149,8 @@ def configure_parser(parser):
                         "(default: 10,1; warmstart: none)")
     parser.add_argument("--init", metavar="CHECKPOINT", help="start from this checkpoint's weights (e.g. Ours (VO)) "
                         "with a fresh optimizer, instead of random weights")
+    parser.add_argument("--coarse-saliency-lr", type=float, metavar="K", help="multiply the learning rate of the "
+                        "saliency heads of the two coarsest levels by K (default: 1, the paper's)")
     parser.add_argument("--triplet-weight", choices=["loss", "unit"],
                         help="loss: the gradient of the mean loss (the paper, default); unit: the mean of each "
                         "triplet's gradient scaled to unit norm at the network's outputs")
@@ -227,6 +242,9 @@ def train_run(args, device, rank, world, dataset):
     seed = 0 if args.seed is None else args.seed
     micro_batch = 1 if args.micro_batch is None else args.micro_batch
     triplet_weight = args.triplet_weight or "loss"
+    coarse_saliency_lr = 1.0 if args.coarse_saliency_lr is None else args.coarse_saliency_lr
+    if not (math.isfinite(coarse_saliency_lr) and coarse_saliency_lr > 0):
+        raise ValueError(f"--coarse-saliency-lr: expected a positive multiplier, got {coarse_saliency_lr}")
     if (args.steps is not None and args.steps < 1) or args.checkpoint_every < 1:
         raise ValueError("--steps and --checkpoint-every: expected positive integers")
     if triplet_weight not in phase.triplet_weights:
@@ -247,14 +265,14 @@ def train_run(args, device, rank, world, dataset):
     recipe = {"loss": loss, "seed": seed, "epoch_triplets": epoch_triplets, "steps": steps,
               "steps_per_epoch": steps_per_epoch, "iterations": iterations, "effective_batch": effective_batch,
               "micro_batch": micro_batch, "processes": world, "init": args.init, "triplet_weight": triplet_weight,
-              "lr": lr_phases, "lam": lam_phases}
+              "lr": lr_phases, "lam": lam_phases, "coarse_saliency_lr": coarse_saliency_lr}
     log_path = Path(args.log or Path(args.out).with_suffix(".csv"))
     check_output(args.out, "--out")
     check_output(log_path, "--log")
 
     torch.manual_seed(seed)
     net = FeatureSaliencyNet(widths).to(device)
-    optimizer = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=lr_phases[0])
+    optimizer = torch.optim.Adam(parameter_groups(net, coarse_saliency_lr), lr=lr_phases[0])
     progress = {"step": 0, "skipped_steps": 0, "elapsed_s": 0.0}
     if args.init and not args.resume:
         start_from = FeatureSaliencyNet.load(args.init)
@@ -273,6 +291,9 @@ def train_run(args, device, rank, world, dataset):
         changed = differences(checkpoint["train"]["recipe"], recipe)
         if changed or checkpoint["config"] != net.config:
             raise ValueError(f"{args.out}: saved with other settings ({', '.join(changed) or 'widths'})")
+        if len(checkpoint["train"]["optimizer"]["param_groups"]) != len(optimizer.param_groups):
+            raise ValueError(f"{args.out}: saved by a tcref from before --coarse-saliency-lr (one group of "
+                             f"parameters in its optimizer); finish it with that version, or start it again")
         net.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["train"]["optimizer"])
         progress = checkpoint["train"]["progress"]
@@ -326,7 +347,7 @@ def train_run(args, device, rank, world, dataset):
         step = progress["step"]
         lr, lam = schedule(step, steps_per_epoch, lr_phases, lam_phases)
         for group in optimizer.param_groups:
-            group["lr"] = lr
+            group["lr"] = lr * group["lr_scale"]
         indices = stream_indices(sampler, step * accumulation * micro_batch, accumulation * micro_batch)
         micro_batches = [to_device(default_collate([dataset[i] for i in indices[j:j + micro_batch]]), device)
                          for j in range(0, len(indices), micro_batch)]

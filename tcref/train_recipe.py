@@ -7,7 +7,8 @@ A checkpoint of ``python -m tcref train`` holds, under ``train``:
   ``triplet_weight``, ``lr`` and ``lam``: the values of the schedule's two phases, the
   initialisation epoch's and the later one's, or one value for every step, defaults filled in
   (with ``steps_per_epoch`` they give the value of every step; ``lam`` is ``None`` for the
-  warm start, which has none), and
+  warm start, which has none), ``coarse_saliency_lr`` (the multiplier of the coarse saliency
+  heads' learning rate), and
   ``init``: the file its weights started from, as given, or ``None`` for random weights);
 - ``parts``: the recipes of the runs before it, oldest first: the first from random weights,
   each next one, and this run, from the weights of the one before (``--init``).
@@ -18,9 +19,11 @@ to ``OUT_part1.pt``, ``OUT_part2.pt``, ... beside ``OUT``; with ``--resume`` it 
 finished parts, resumes the unfinished one and goes on. The network's widths are the
 checkpoint's ``config``.
 
-Checkpoints written before the chain and the explicit ``lr``/``lam`` were recorded still
-read and resume (:func:`upgrade`): their runs used the fixed schedule of their loss, and
-their ``parts`` are unknown (a chain whose first run has an ``init`` is incomplete).
+Checkpoints written before the chain, the explicit ``lr``/``lam`` and ``coarse_saliency_lr``
+were recorded still read (:func:`upgrade`): their runs used the fixed schedule of their loss
+and no multiplier, and their ``parts`` are unknown (a chain whose first run has an ``init`` is
+incomplete). An unfinished one from before ``coarse_saliency_lr`` does not resume: its
+optimizer has one group of parameters, where ``tcref.train.parameter_groups`` makes two.
 """
 
 import copy
@@ -33,18 +36,19 @@ from tcref.net import CHECKPOINT_KIND
 OLD_SCHEDULES = {"warmstart": ((1e-3,), None), "full": ((1e-4, 1e-5), (10.0, 1.0)),
                  "vo": ((1e-4, 1e-5), (10.0, 1.0))}  # loss -> (lr, lam) of runs that did not record them
 SETTINGS = {"loss": "loss", "seed": "seed", "epoch_triplets": "epoch_triplets", "steps": "steps",
-            "micro_batch": "micro_batch", "triplet_weight": "triplet_weight"}  # recipe key -> argument (as is)
+            "micro_batch": "micro_batch", "triplet_weight": "triplet_weight",
+            "coarse_saliency_lr": "coarse_saliency_lr"}  # recipe key -> argument (as is)
 LISTS = {"iterations": "iterations", "lr": "lr", "lam": "lam"}  # recipe key -> argument (comma-separated)
 RECIPE_OPTIONS = ["--loss", "--seed", "--epoch-triplets", "--steps", "--micro-batch", "--triplet-weight",
-                  "--iterations", "--lr", "--lam", "--init", "--widths"]  # what --recipe sets
+                  "--coarse-saliency-lr", "--iterations", "--lr", "--lam", "--init", "--widths"]  # what --recipe sets
 
 
 def upgrade(recipe):
-    """A recipe as this version writes it: ``triplet_weight`` (``"loss"``) and ``lr``/``lam`` filled in
-    for runs from before those were recorded (the fixed schedule of their loss)."""
+    """A recipe as this version writes it: ``triplet_weight`` (``"loss"``), ``lr``/``lam`` (the fixed
+    schedule of their loss) and ``coarse_saliency_lr`` (1) filled in for runs from before those were recorded."""
     lr, lam = OLD_SCHEDULES.get(recipe.get("loss"), (None, None))
     recipe = dict(recipe)
-    for key, value in (("triplet_weight", "loss"), ("lr", lr), ("lam", lam)):
+    for key, value in (("triplet_weight", "loss"), ("lr", lr), ("lam", lam), ("coarse_saliency_lr", 1.0)):
         recipe.setdefault(key, value)
     return recipe
 

@@ -136,6 +136,26 @@ def test_init_starts_from_a_checkpoint_and_epoch_zero_skips_the_initialisation_e
         train.train_run(args, torch.device("cpu"), 0, 1, dataset)
 
 
+def test_coarse_saliency_lr_steps_the_two_coarsest_saliency_heads_k_times_as_far(tmp_path):
+    """Adam's first step moves every weight by lr * g / (|g| + eps), at most lr: 1e-4 for every
+    parameter, 100 * 1e-4 for the saliency heads of levels 2 and 3 with --coarse-saliency-lr 100."""
+    dataset = PlaneTriplets(24)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    first, _ = run_main(tmp_path / "a", dataset, "--iterations", "1,1,1,1")
+    second, log = run_main(tmp_path / "b", dataset, "--iterations", "1,1,1,1", "--init", str(tmp_path / "a" / "net.pt"),
+                           "--epoch-triplets", "0", "--steps", "1", "--lr", "1e-4", "--coarse-saliency-lr", "100")
+    assert float(log[0]["lr"]) == 1e-4 and second["train"]["recipe"]["coarse_saliency_lr"] == 100
+    change = {k: (first["model"][k] - second["model"][k]).abs().max().item() for k in first["model"]
+              if first["model"][k].is_floating_point() and "running" not in k}
+    coarse = [k for k in change if k.startswith(("saliency_heads.2.", "saliency_heads.3."))]
+    assert len(coarse) == 4 and all(0.5e-2 < change[k] <= 1.0002e-2 for k in coarse), change
+    assert all(change[k] <= 1.02e-4 for k in change if k not in coarse)  # the float32 rounding of weights near 1
+    run_main(tmp_path / "b", dataset, "--iterations", "1,1,1,1", "--max-minutes", "0")
+    with pytest.raises(ValueError, match=r"other settings \(coarse_saliency_lr\)"):
+        run_main(tmp_path / "b", dataset, "--iterations", "1,1,1,1", "--coarse-saliency-lr", "10", "--resume")
+
+
 def test_triplet_weight_is_part_of_the_recipe_and_resume_checks_it(tmp_path):
     dataset = PlaneTriplets(24)
     interrupted, _ = run_main(tmp_path, dataset, "--triplet-weight", "unit", "--max-minutes", "0")
@@ -235,6 +255,7 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
             (["--lr", "1e-4,1e-5,1e-6"], "--lr: expected 1 or 2 values, got '1e-4,1e-5,1e-6'"),
             (["--lr", "0"], "--lr: expected positive numbers, got '0'"),
             (["--lam", "-1"], "--lam: expected non-negative numbers, got '-1'"),
+            (["--coarse-saliency-lr", "0"], "--coarse-saliency-lr: expected a positive multiplier, got 0.0"),
             (["--loss", "warmstart", "--lam", "10"], "--lam: --loss warmstart has no lambda"),
             (["--recipe", str(DATA / "models" / "ours.pt"), "--steps", "3"], "--recipe sets --steps"),
             (["--iterations", "4,4"], "--iterations: expected 4 values, got '4,4'")]:

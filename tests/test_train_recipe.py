@@ -20,12 +20,12 @@ def load(path):
 
 def test_a_recipe_reruns_its_chain_with_the_weights_of_the_runs_by_hand(tmp_path, capsys):
     """Two runs by hand on data_small (a warm start of 2 steps, then Ours (VO) of 1 step from it at one
-    lr and lambda), then --recipe of the second: stopped after its first step, resumed, the same weights."""
+    lr and lambda, its coarse saliency heads at 10x), then --recipe of the second: stopped after its first step, resumed, the same weights."""
     hand, rerun = tmp_path / "hand", tmp_path / "rerun"
     assert main(["train", "--loss", "warmstart", "--epoch-triplets", "0", "--steps", "2",
                  "--out", str(hand / "ws.pt"), *SMALL]) == 0
     assert main(["train", "--loss", "vo", "--init", str(hand / "ws.pt"), "--steps", "1", "--seed", "1",
-                 "--lr", "1e-4", "--lam", "10", "--out", str(hand / "vo.pt"), *SMALL]) == 0
+                 "--lr", "1e-4", "--lam", "10", "--coarse-saliency-lr", "10", "--out", str(hand / "vo.pt"), *SMALL]) == 0
     by_hand = [load(hand / "ws.pt"), load(hand / "vo.pt")]
     assert [r["loss"] for r in chain(by_hand[1])] == ["warmstart", "vo"]
 
@@ -65,12 +65,15 @@ def test_part_paths():
     assert part_paths("out/mine.pt", 3) == [Path("out/mine_part1.pt"), Path("out/mine_part2.pt"), Path("out/mine.pt")]
 
 
-BUNDLED_CHAINS = {  # the README's Training commands: (loss, steps, seed, micro_batch, epoch_triplets, triplet_weight, lr, lam)
-    "warmstart.pt": [("warmstart", 169, 0, 2, 0, "loss", (1e-3,), None), ("warmstart", 165, 0, 2, 0, "loss", (1e-3,), None)],
-    **{name: [(loss, 160, 0, 8, 3200, "loss", (1e-4, 1e-5), (10.0, 1.0)),
-              (loss, 300, 1, 8, 6400, "unit", (1e-4, 1e-5), (10.0, 1.0)),
-              (loss, 2000, 2, 8, 32000, "unit", (1e-4, 1e-5), (10.0, 1.0)),  # all inside the initialisation epoch
-              (loss, 700, 3, 8, 0, "unit", (1e-5,), (1.0,))]  # the paper's drop
+BUNDLED_CHAINS = {  # the README's Training commands:
+    # (loss, steps, seed, micro_batch, epoch_triplets, triplet_weight, lr, lam, coarse_saliency_lr)
+    "warmstart.pt": [("warmstart", 169, 0, 2, 0, "loss", (1e-3,), None, 1.0),
+                     ("warmstart", 165, 0, 2, 0, "loss", (1e-3,), None, 1.0)],
+    **{name: [(loss, 160, 0, 8, 3200, "loss", (1e-4, 1e-5), (10.0, 1.0), 1.0),
+              (loss, 300, 1, 8, 6400, "unit", (1e-4, 1e-5), (10.0, 1.0), 1.0),
+              (loss, 2000, 2, 8, 32000, "unit", (1e-4, 1e-5), (10.0, 1.0), 1.0),  # all inside the initialisation epoch
+              (loss, 700, 3, 8, 0, "unit", (1e-5,), (1.0,), 1.0),  # the paper's drop
+              (loss, 400, 4, 8, 0, "unit", (1e-4,), (1.0,), 100.0)]  # the coarse saliency heads at 100x
        for name, loss in (("ours.pt", "full"), ("ours_vo.pt", "vo"))},
 }
 
@@ -80,6 +83,6 @@ def test_the_bundled_networks_carry_their_documented_chains(name):
     runs = chain(load(DATA / "models" / name))
     expected = BUNDLED_CHAINS["warmstart.pt"] + (BUNDLED_CHAINS[name] if name != "warmstart.pt" else [])
     assert [(r["loss"], r["steps"], r["seed"], r["micro_batch"], r["epoch_triplets"], r["triplet_weight"], r["lr"],
-             r["lam"]) for r in runs] == expected
+             r["lam"], r["coarse_saliency_lr"]) for r in runs] == expected
     assert runs[0]["init"] is None and all(r["init"] for r in runs[1:])
     assert all(r["iterations"] == (16, 12, 8, 4) and r["processes"] == 1 for r in runs)

@@ -5,6 +5,9 @@ Each point is one ``python -m tcref evaluate --data val_town --methods ours,ours
 validation pairs, the ceiling included), reduced to what notebook 07 plots:
 
     python data_small/models/validation/learning_curve.py OUT.json TRIPLETS:FILE.json ...
+    python data_small/models/validation/learning_curve.py OUT.json --extend TRIPLETS:FILE.json ...
+
+(``--extend``: keep the points already in ``OUT.json`` and add these; how part 5 was added.)
 
 ``TRIPLETS`` is how many training triplets the checkpoints evaluated in ``FILE.json`` had
 seen in all (every part of their chain). The evaluations themselves are not bundled (the
@@ -13,6 +16,7 @@ kept checkpoints are not either): the curve is their summary.
 
 import json
 import sys
+from pathlib import Path
 
 METHODS = ("ours", "ours_vo")  # of each evaluation, those it holds
 
@@ -30,11 +34,17 @@ def point(triplets, results, method):
 
 def main(out, *sources):
     curve = {"data": None, "pairs": None, "methods": {}}
+    if sources and sources[0] == "--extend":
+        with open(out) as f:
+            curve, sources = json.load(f), sources[1:]
     for source in sources:
         triplets, path = source.split(":", 1)
         with open(path) as f:
             results = json.load(f)
-        curve["data"], curve["pairs"] = results["data"], results["pairs"]
+        town = Path(results["data"]).name  # the town's folder, wherever it was evaluated from
+        if curve["data"] not in (None, town) or curve["pairs"] not in (None, results["pairs"]):
+            raise ValueError(f"{path}: {results['pairs']} pairs of {town}, not of the curve's town {curve['data']}")
+        curve["data"], curve["pairs"] = town, results["pairs"]
         for method in (m for m in METHODS if m in results["methods"]):
             curve["methods"].setdefault(method, []).append(point(int(triplets), results, method))
     for points in curve["methods"].values():
