@@ -65,8 +65,8 @@ def load_networks(paths):
     return networks
 
 
-def _collate(frames):
-    """Stack the fields the methods read from a list of frame dicts."""
+def collate_frames(frames):
+    """Stack the fields the methods read from a list of frame dicts (``PairDataset`` items' ``"r"`` / ``"q"``)."""
     return {field: torch.stack([torch.as_tensor(frame[field]) for frame in frames])
             for field in ("rgb", "depth", "K", "labels", "T_w_c")}
 
@@ -129,7 +129,7 @@ def network_accuracy(net, pairs, pair_ids, batch_size=16, iterations=baselines.I
     t_m, r_deg, ceiling_t_m = [], [], []
     for start in range(0, len(pair_ids), batch_size):
         items = [pairs[i] for i in pair_ids[start:start + batch_size]]
-        r, q = _collate([item["r"] for item in items]), _collate([item["q"] for item in items])
+        r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
         T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
         F_r, S_r, F_q, S_q = baselines.network_outputs(net, r["rgb"].to(device), q["rgb"].to(device))
         inputs = (F_r, S_r, r["depth"].float().to(device), r["K"].float().to(device), F_q, S_q,
@@ -201,7 +201,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     done = {m: {} for m in methods}  # (frame key r, frame key q) -> T_q_r of every registration made
     for start in range(0, len(pair_ids), batch_size):
         items = [pairs[i] for i in pair_ids[start:start + batch_size]]
-        r, q = _collate([item["r"] for item in items]), _collate([item["q"] for item in items])
+        r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
         keys = [(_frame_key(item["sequence_r"], item["r"]), _frame_key(item["sequence_q"], item["q"]))
                 for item in items]
         T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
@@ -240,7 +240,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
                 if key not in done[methods[0]]:
                     wanted[key] = (item[side], item["q"])
         if wanted:
-            r, q = _collate([f[0] for f in wanted.values()]), _collate([f[1] for f in wanted.values()])
+            r, q = collate_frames([f[0] for f in wanted.values()]), collate_frames([f[1] for f in wanted.values()])
             for name, (T, _, _, _, _) in _register(methods, networks, r, q, iterations=iterations, guard=guard,
                                                    starts=starts)[0].items():
                 done[name].update(zip(wanted, T))

@@ -190,7 +190,10 @@ def figure_coverage(results):
     ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="share of pairs accepted (most confident first)",
            ylabel="within 0.25 m among the accepted", title=f"Coverage against accuracy ({results['pairs']} pairs)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.lines:
+        ax.legend(fontsize=8)
+    else:  # every method succeeded everywhere, or failed everywhere: no score has anything to separate
+        ax.text(0.5, 0.5, "no method has both successes and failures to separate", ha="center", va="center")
     figure.tight_layout()
     return figure
 

@@ -1,6 +1,7 @@
 """tcref.evaluate: the benchmark on exact pairs, its outputs, and the command line's errors."""
 
 import json
+import warnings
 
 import pytest
 import torch
@@ -174,8 +175,10 @@ def test_guarded_pyramid(fake_data, tmp_path):
     results = evaluate.run_benchmark(fake_data, {}, methods=["intensity"], max_triplets=0, progress=False, guard=True)
     assert results["guard"] is True and results["methods"]["intensity"]["success@0.1"] == 1.0  # exact pairs
     assert report.format_ceiling(results).startswith("within 0.25 m, started at (the pyramid guarded)")
-    assert cli.main(["evaluate", "--data", str(fake_data), "--checkpoint", "--methods", "intensity", "--guard",
-                     "--max-triplets", "0", "--quiet", "--out", str(tmp_path)]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # e.g. a legend without lines: every pair exact, no score separates
+        assert cli.main(["evaluate", "--data", str(fake_data), "--checkpoint", "--methods", "intensity", "--guard",
+                         "--max-triplets", "0", "--quiet", "--out", str(tmp_path)]) == 0
     assert json.loads((tmp_path / "results.json").read_text())["guard"] is True
 
 

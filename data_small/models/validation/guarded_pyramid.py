@@ -10,7 +10,7 @@ import torch
 from tcref import align, se3
 from tcref.baselines import network_outputs
 from tcref.data import PairDataset
-from tcref.evaluate import _collate
+from tcref.evaluate import collate_frames
 from tcref.metrics import pose_errors
 from tcref.net import FeatureSaliencyNet
 
@@ -26,7 +26,7 @@ for path in sys.argv[2:]:
     with torch.no_grad():
         for start in range(0, len(pairs), 16):
             items = [pairs[i] for i in range(start, min(start + 16, len(pairs)))]
-            r, q = _collate([item["r"] for item in items]), _collate([item["q"] for item in items])
+            r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
             T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
             F_r, S_r, F_q, S_q = network_outputs(net, r["rgb"], q["rgb"])
             for (guard, a), out in t_m.items():

@@ -11,7 +11,7 @@ import torch
 from tcref import align
 from tcref.baselines import START_GRID, network_outputs
 from tcref.data import PairDataset
-from tcref.evaluate import _collate
+from tcref.evaluate import collate_frames
 from tcref.metrics import pose_errors
 from tcref.net import FeatureSaliencyNet
 
@@ -25,7 +25,7 @@ t_m, cost = {False: [], True: []}, {False: [], True: []}  # per guard: (pairs, s
 with torch.no_grad():
     for start in range(0, len(pairs), 16):
         items = [pairs[i] for i in range(start, min(start + 16, len(pairs)))]
-        r, q = _collate([item["r"] for item in items]), _collate([item["q"] for item in items])
+        r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
         T_true = torch.stack([torch.as_tensor(item["T_q_r"]) for item in items])
         F_r, S_r, F_q, S_q = network_outputs(net, r["rgb"], q["rgb"])
         args = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
