@@ -7,7 +7,8 @@ Consistency Loss*, CoRL 2020. Each equation of the paper has one home here:
 - ``tcref.camera``   pinhole projection, backprojection, intrinsics per pyramid level
 - ``tcref.warp``     warping reference pixels into the query, bilinear sampling
 - ``tcref.robust``   the Huber norm and its IRLS weight
-- ``tcref.align``    inverse-compositional Gauss-Newton, one level and the pyramid
+- ``tcref.align``    inverse-compositional Gauss-Newton, one level and the pyramid (and its guard)
+- ``tcref.starts``   the pyramid from several starts, the best end kept (a deviation)
 - ``tcref.losses``   transform consistency and transform accuracy losses
 - ``tcref.net``      the DispNet-like feature + saliency network
 - ``tcref.data``     reading the bundled dataset ``data_small/``

@@ -92,9 +92,8 @@ from the last estimate of the coarser one; intrinsics from
 
 **The guard** (``align_pyramid(..., guard=True)``; a deviation from the paper, off by default).
 A coarse level's cost has its own minima, and from any start the pyramid's two coarsest levels
-(40×24 and 20×12 px at 160×96) walk to them: started *at the truth*, the bundled network keeps
-only 60% of the validation pairs within 0.25 m, about what it reaches from the identity. The
-guard keeps level :math:`l`'s result :math:`T'` (for :math:`l \geq 1`) only where it does not
+(40×24 and 20×12 px at 160×96) walk to them: started *at the truth*, a trained network keeps
+about as many pairs within 0.25 m as it reaches from the identity. The guard keeps level :math:`l`'s result :math:`T'` (for :math:`l \geq 1`) only where it does not
 raise the cost per valid pixel at the next finer level,
 
 .. math::
@@ -103,15 +102,10 @@ raise the cost per valid pixel at the next finer level,
 
 with :math:`T` the pose the level started from (:func:`mean_cost`); elsewhere the level stays at
 :math:`T`. Per valid pixel, because a pose that moves the reference out of view lowers the sum.
-With it the truth stays put (91% of the validation pairs), a start near the truth is kept
-(75% from a quarter of the way to the identity, against 61%), and from the identity it gives
-the same (55%, one pair fewer); measured in ``data_small/models/validation/guarded_pyramid.txt``.
-
-**Several starts** (:func:`align_from_starts`; a deviation from the paper, which starts at the
-identity). The guard keeps a good start, so starts spread over the likely poses stay apart, and
-the end with the lowest cost per valid pixel at level 0 is kept, the ``cost`` confidence of
-``tcref.confidence``. With the 9 starts of ``tcref.baselines.START_GRID`` and the guard, the
-bundled network relocalizes 63% of the validation pairs (55% from the identity).
+With it the truth stays put for far more pairs and a start near the truth is kept, while from
+the identity it relocalizes about as many as without it (measured on the validation town in
+``data_small/models/validation/guarded_pyramid.txt``): a guard for a good prior, and what lets
+several starts stay apart (``tcref.starts``).
 """
 
 import torch
@@ -357,33 +351,6 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
             steps = [torch.where(keep[:, None, None], T, start.to(T.dtype)) for T in steps]
         iterates += steps
     return iterates
-
-
-def align_from_starts(F_r, S_r, D_r, K_r, F_q, S_q, K_q, starts, iterations=(16, 12, 8, 4), gamma=GAMMA,
-                      backend="auto", guard=False):
-    r""":func:`align_pyramid` from each of ``K`` starting poses; per pair, the run whose last pose has the
-    lowest :func:`mean_cost` at level 0 (module docstring, "Several starts").
-
-    Args:
-        as :func:`align_pyramid`, with ``starts`` ``(K, 4, 4)``: the starting poses ``T_q_r``, the same for
-            every pair (ties keep the earlier start).
-
-    Returns:
-        iterates: the ``sum(iterations)`` poses ``(B, 4, 4)`` of the run kept for each pair, coarsest level first.
-        kept: ``(B,)`` the index of the start kept.
-    """
-    check_tensor(starts, "starts", (4, 4))
-    if starts.dim() != 3 or len(starts) == 0:
-        raise ValueError(f"starts: expected shape (K, 4, 4) with K >= 1, got {tuple(starts.shape)}")
-    B = F_r[0].shape[0]
-    runs = [align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=start.to(F_r[0]).expand(B, 4, 4),
-                          iterations=iterations, gamma=gamma, backend=backend, guard=guard) for start in starts]
-    level_0 = (F_r[0], None if S_r is None else S_r[0], D_r, K_r, F_q[0], None if S_q is None else S_q[0], K_q)
-    with torch.no_grad():
-        costs = torch.stack([mean_cost(*level_0, run[-1], gamma)[0] for run in runs], 1)  # (B, K)
-    kept = costs.argmin(1)  # (B,): the first of equal costs
-    pairs = torch.arange(B, device=kept.device)
-    return [torch.stack(poses, 1)[pairs, kept] for poses in zip(*runs)], kept
 
 
 def mean_cost(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):

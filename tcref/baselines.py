@@ -38,28 +38,10 @@ import cv2
 import numpy as np
 import torch
 
-from tcref import align, confidence
+from tcref import align, confidence, starts as several_starts
 from tcref import handcrafted as handcrafted_features
 
 ITERATIONS = (16, 12, 8, 4)  # Gauss-Newton iterations per level, coarsest first (paper §4)
-
-
-def start_grid(across=(-0.8, 0.0, 0.8), along=(-1.5, 0.0, 1.5)):
-    """Starting poses ``T_q_r`` ``(K, 4, 4)`` float64 for ``tcref.align.align_from_starts``: the identity first, then
-    every other translation of a grid ``across`` the road (camera x, metres) and ``along`` it (camera z).
-
-    The default 3 × 3 grid spans about one standard deviation of the true poses of the validation town's pairs
-    (``make-data --seed 3``: 0.82 m in x, 1.39 m in z, 0.02 m in y; their yaw 5.2°, not spread here). With the guard
-    it relocalized 63.3% of those pairs (5 starts, the identity and the grid's four edge centres: 61.3%; the
-    identity alone 54.6%).
-    """
-    offsets = [(0.0, 0.0)] + [(x, z) for x in across for z in along if (x, z) != (0.0, 0.0)]
-    T = torch.eye(4, dtype=torch.float64).repeat(len(offsets), 1, 1)
-    T[:, 0, 3], T[:, 2, 3] = (torch.tensor(c, dtype=torch.float64) for c in zip(*offsets))
-    return T
-
-
-START_GRID = start_grid()  # (9, 4, 4): the identity, then the other eight translations of the grid
 GRAY = (0.299, 0.587, 0.114)  # ITU-R BT.601 luma weights of R, G, B
 # ORB at 160×96: OpenCV's defaults (31-pixel patch and border, 8 levels) would keep
 # only a 98×34-pixel band of the image and scales below 30 pixels; a 15-pixel patch,
@@ -187,17 +169,17 @@ def standardize(image):
 
 def direct_pose(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, iterations=ITERATIONS, T_init=None, with_scores=True,
                 guard=False, starts=None):
-    """``align_pyramid`` of two feature pyramids from ``T_init`` (``None``: the identity), or ``align_from_starts``
-    from ``starts`` ``(K, 4, 4)``, with or without the ``guard``, as a method's ``(T_q_r float64, failed, scores)``
-    (``tcref.confidence.alignment_confidence``; ``{}`` without scores)."""
+    """``align_pyramid`` of two feature pyramids from ``T_init`` (``None``: the identity), or
+    ``tcref.starts.align_from_starts`` from ``starts`` ``(K, 4, 4)``, with or without the ``guard``, as a method's
+    ``(T_q_r float64, failed, scores)`` (``tcref.confidence.alignment_confidence``; ``{}`` without scores)."""
     if starts is None:
         iterates = align.align_pyramid(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, T_init=T_init, iterations=iterations,
                                        guard=guard)
     elif T_init is not None:
         raise ValueError("direct_pose: give T_init or starts, not both")
     else:
-        iterates = align.align_from_starts(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, starts, iterations=iterations,
-                                           guard=guard)[0]
+        iterates = several_starts.align_from_starts(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, starts,
+                                                    iterations=iterations, guard=guard)[0]
     scores = {}
     if with_scores:
         scores = confidence.alignment_confidence(F_r[0], None if S_r is None else S_r[0], depth_r, K_r, F_q[0],

@@ -11,7 +11,7 @@ runs them in order, prints each result and writes all of them to ``--out``
 - ``registration_backward``: median milliseconds of a forward + backward pass of one
   pyramid registration with respect to all features and saliency (the training cost).
 - ``guard_and_starts``: ms per registration of ``align_pyramid`` plain, with its guard, and
-  :func:`tcref.align.align_from_starts` from the 9 starts of ``tcref.baselines.START_GRID`` with the
+  :func:`tcref.starts.align_from_starts` from the 9 starts of ``tcref.starts.START_GRID`` with the
   guard (B = 8, C = 16), interleaved, and their ratios to the plain pyramid.
 - ``training``: training triplets/s (:func:`training_throughput`), full and VO loss, next to
   the same step with the solver's ``backend="reference"``, and their ratio.
@@ -31,6 +31,7 @@ from torch.utils.data import default_collate
 
 from tcref import align, se3, warp
 from tcref.files import check_output, write_json
+from tcref.starts import START_GRID, align_from_starts
 
 FAR = 1e6  # metres: the depth at which exact_reference draws pixels without depth
 
@@ -145,12 +146,11 @@ def measure_guard_and_starts(args):
 
 
 def _guard_and_starts(args, threads):
-    from tcref.baselines import START_GRID  # here: the baselines need OpenCV, the other measurements do not
     torch.set_num_threads(threads)
     inputs, _ = _pyramid_inputs(8, 16)
     runs = {"plain": lambda: align.align_pyramid(*inputs),
             "guarded": lambda: align.align_pyramid(*inputs, guard=True),
-            "9_starts_guarded": lambda: align.align_from_starts(*inputs, START_GRID, guard=True)}
+            "9_starts_guarded": lambda: align_from_starts(*inputs, START_GRID, guard=True)}
     times = {name: [] for name in runs}
     with torch.no_grad():
         for run in runs.values():  # warm-up

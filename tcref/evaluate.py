@@ -36,6 +36,7 @@ from tcref.files import check_output
 from tcref.metrics import (CLASSES, condition_order, condition_pair, median_matrix, pose_errors,
                            relative_pose_error, relative_saliency, summarize, summarize_saliency)
 from tcref.net import FeatureSaliencyNet
+from tcref.starts import START_GRID
 
 
 def load_networks(paths):
@@ -92,7 +93,7 @@ def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATI
     """Every method on a batch: ``{name: (T_q_r (B, 4, 4), failed (B,), scores, saliency_r, saliency_q)}``; with
     ``T_true`` also the ceiling, ``{name: {schedule key: T_q_r}}`` of every direct method started at the truth.
     ``guard``: the direct methods run ``align_pyramid`` with its guard; ``starts`` ``(K, 4, 4)``: from these
-    (``tcref.align.align_from_starts``) instead of the identity (the ceiling starts at the truth alone)."""
+    (``tcref.starts.align_from_starts``) instead of the identity (the ceiling starts at the truth alone)."""
     out, ceiling = {}, {}
     for name in methods:
         if name not in baselines.DIRECT:
@@ -161,8 +162,8 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         iterations: Gauss-Newton iterations per level of the direct methods, coarsest first.
         guard: run the direct methods' pyramid with its guard (``tcref.align``; from the identity and in the
             ceiling), a deviation from the paper.
-        multistart: start the direct methods from the poses of ``tcref.baselines.START_GRID`` and keep each
-            pair's end of lowest cost per valid pixel (``tcref.align.align_from_starts``), a deviation from
+        multistart: start the direct methods from the poses of ``tcref.starts.START_GRID`` and keep each
+            pair's end of lowest cost per valid pixel (``tcref.starts.align_from_starts``), a deviation from
             the paper; the ceiling still starts at the truth alone.
 
     Returns:
@@ -189,7 +190,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     bar = tqdm(total=len(pair_ids) + len(triplet_ids), unit="pair", disable=not progress, desc="relocalizing")
 
     fallback = fallback or {}
-    starts = baselines.START_GRID if multistart else None
+    starts = START_GRID if multistart else None
     for m, (score, _) in fallback.items():
         if m not in methods or score not in baselines.SCORES.get(m, ()):
             raise ValueError(f"fallback: expected a method that runs ({', '.join(methods)}) and one of its "
@@ -362,7 +363,7 @@ def configure_parser(parser):
                         help="run the direct methods' pyramid with its guard (a level's result kept only where it "
                              "does not raise the next finer level's cost per valid pixel; tcref.align)")
     parser.add_argument("--multistart", action="store_true",
-                        help="start the direct methods from the 9 poses of tcref.baselines.START_GRID (the identity "
+                        help="start the direct methods from the 9 poses of tcref.starts.START_GRID (the identity "
                              "and offsets across and along the road) and keep the end of lowest cost per valid "
                              "pixel; with --guard, as measured")
     parser.add_argument("--fallback", nargs="+", default=[], metavar="METHOD:SCORE:THRESHOLD",

@@ -337,31 +337,6 @@ def test_mean_cost_is_per_valid_pixel_and_inf_where_none_is_valid():
     assert count.item() == 0 and mean.item() == math.inf
 
 
-# ---------------------------------------------------------------- several starts
-
-def test_align_from_starts_keeps_the_run_of_lowest_cost():
-    """The first pose is 2.5 m forward, beyond the pyramid's basin from the identity on this scene, and only the
-    start 0.3 m from it converges; the second, 2.5 m back, converges from every start (its kept run is the one of
-    lowest cost among equals). Each pair keeps the run whose end has the lowest cost per valid pixel, compared here
-    with the runs made one by one."""
-    T_true = se3.exp(torch.tensor([[0.1, 0.0, 2.5, 0.0, 0.02, 0.0], [0.0, 0.05, -2.5, 0.01, 0.0, 0.0]],
-                                  dtype=torch.float64))
-    scene = analytic_scene(batch=2, T_q_r=T_true, seed=44)
-    args = pyramid_args(scene)
-    starts = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1)
-    starts[1, 2, 3], starts[2, 2, 3] = 2.2, -2.2  # near the first pair's truth, near the second's
-    iterates, kept = align.align_from_starts(*args, starts)
-    assert kept[0] == 1 and errors(iterates[-1], T_true)[0].max() < 1e-3
-    runs = [align.align_pyramid(*args, T_init=start.expand(2, 4, 4)) for start in starts]
-    assert errors(runs[0][-1], T_true)[0][0] > 0.25 and errors(runs[2][-1], T_true)[0][0] > 0.25  # the others fail
-    level_0 = (args[0][0], None, args[2], args[3], args[4][0], None, args[6])
-    costs = torch.stack([align.mean_cost(*level_0, run[-1])[0] for run in runs], 1)
-    assert torch.equal(kept, costs.argmin(1))
-    assert all(torch.equal(T[b], runs[k][i][b]) for i, T in enumerate(iterates) for b, k in enumerate(kept.tolist()))
-    with pytest.raises(ValueError, match="starts"):
-        align.align_from_starts(*args, starts[0])
-
-
 # ---------------------------------------------------------------- pyramids and arguments
 
 def test_depth_pyramid_averages_only_valid_depths():

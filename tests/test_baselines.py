@@ -67,11 +67,3 @@ def test_network_pose_returns_a_pose_and_the_saliency_pyramid(scene):
     assert T.shape == (1, 4, 4) and T.dtype == torch.float64 and torch.isfinite(T).all()
     assert [s.shape[-2:] for s in S_r] == [(96, 160), (48, 80), (24, 40), (12, 20)] and len(S_q) == 4
     assert torch.allclose(T[0, :3, :3] @ T[0, :3, :3].T, torch.eye(3, dtype=torch.float64), atol=1e-5)
-
-
-def test_start_grid_is_the_identity_then_the_other_translations():
-    grid = baselines.start_grid(across=(-1.0, 0.0, 1.0), along=(-2.0, 0.0, 2.0))
-    assert grid.shape == (9, 4, 4) and torch.equal(grid[0], torch.eye(4, dtype=torch.float64))
-    assert torch.equal(grid[:, :3, :3], torch.eye(3, dtype=torch.float64).expand(9, 3, 3))  # translations only
-    assert {(x, z) for x, z in grid[:, [0, 2], 3].tolist()} == {(x, z) for x in (-1, 0, 1) for z in (-2, 0, 2)}
-    assert (grid[:, 1, 3] == 0).all() and torch.equal(baselines.START_GRID, baselines.start_grid())

@@ -1,6 +1,6 @@
-"""How many starts (tcref.align.align_from_starts), with and without the guard: within 0.25 m on a town's test
+"""How many starts (tcref.starts.align_from_starts), with and without the guard: within 0.25 m on a town's test
 pairs from the identity, from 5 starts (the identity, 1.5 m forward and back, 0.8 m left and right) and from the
-9 of tcref.baselines.START_GRID, keeping per pair the end of lowest level-0 cost per valid pixel, and (an oracle)
+9 of tcref.starts.START_GRID, keeping per pair the end of lowest level-0 cost per valid pixel, and (an oracle)
 the end nearest the truth. Run from the repository root:
 python data_small/models/validation/several_starts.py TOWN CHECKPOINT"""
 import sys
@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 from tcref import align
-from tcref.baselines import START_GRID, network_outputs
+from tcref.baselines import network_outputs
+from tcref.starts import START_GRID
 from tcref.data import PairDataset
 from tcref.evaluate import collate_frames
 from tcref.metrics import pose_errors

@@ -1,0 +1,66 @@
+r"""Several starts: the registration pyramid from several poses, keeping per pair the best end.
+
+A deviation from the paper, which starts every registration at the identity. The plain
+pyramid ends where its coarse levels take it, whatever the start, so several starts would
+end alike; with the guard (``tcref.align.align_pyramid(..., guard=True)``) a start near the
+truth is kept, so starts spread over the likely poses stay apart. :func:`align_from_starts`
+runs the pyramid from each start and keeps, per pair, the end of lowest cost per valid pixel
+at level 0,
+
+.. math::
+    k^* = \arg\min_k \bar E_0(T^{(k)}), \qquad \bar E_0(T) = E_0(T) / |V_0(T)|
+    \quad (\texttt{tcref.align.mean_cost}),
+
+the ``cost`` confidence of ``tcref.confidence``, which separates successes from failures best.
+:data:`START_GRID` holds the 9 starts that ``python -m tcref evaluate --multistart`` uses
+(chosen on the validation town against 1 and 5 starts, with and without the guard:
+``data_small/models/validation/several_starts.txt``).
+"""
+
+import torch
+
+from tcref.align import GAMMA, align_pyramid, mean_cost
+from tcref.checks import check_tensor
+
+
+def start_grid(across=(-0.8, 0.0, 0.8), along=(-1.5, 0.0, 1.5)):
+    """Starting poses ``T_q_r`` ``(K, 4, 4)`` float64 for :func:`align_from_starts`: the identity first, then every
+    other translation of a grid ``across`` the road (camera x, metres) and ``along`` it (camera z).
+
+    The default 3 × 3 grid spans about one standard deviation of the true poses of the validation town's pairs
+    (``make-data --seed 3``: 0.82 m in x, 1.39 m in z, 0.02 m in y; their yaw 5.2°, not spread here).
+    """
+    offsets = [(0.0, 0.0)] + [(x, z) for x in across for z in along if (x, z) != (0.0, 0.0)]
+    T = torch.eye(4, dtype=torch.float64).repeat(len(offsets), 1, 1)
+    T[:, 0, 3], T[:, 2, 3] = (torch.tensor(c, dtype=torch.float64) for c in zip(*offsets))
+    return T
+
+
+START_GRID = start_grid()  # (9, 4, 4): the identity, then the other eight translations of the grid
+
+
+def align_from_starts(F_r, S_r, D_r, K_r, F_q, S_q, K_q, starts, iterations=(16, 12, 8, 4), gamma=GAMMA,
+                      backend="auto", guard=False):
+    r"""``tcref.align.align_pyramid`` from each of ``K`` starting poses; per pair, the run whose last pose has the
+    lowest ``tcref.align.mean_cost`` at level 0 (module docstring).
+
+    Args:
+        as ``align_pyramid``, with ``starts`` ``(K, 4, 4)``: the starting poses ``T_q_r``, the same for
+            every pair (ties keep the earlier start).
+
+    Returns:
+        iterates: the ``sum(iterations)`` poses ``(B, 4, 4)`` of the run kept for each pair, coarsest level first.
+        kept: ``(B,)`` the index of the start kept.
+    """
+    check_tensor(starts, "starts", (4, 4))
+    if starts.dim() != 3 or len(starts) == 0:
+        raise ValueError(f"starts: expected shape (K, 4, 4) with K >= 1, got {tuple(starts.shape)}")
+    B = F_r[0].shape[0]
+    runs = [align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=start.to(F_r[0]).expand(B, 4, 4),
+                          iterations=iterations, gamma=gamma, backend=backend, guard=guard) for start in starts]
+    level_0 = (F_r[0], None if S_r is None else S_r[0], D_r, K_r, F_q[0], None if S_q is None else S_q[0], K_q)
+    with torch.no_grad():
+        costs = torch.stack([mean_cost(*level_0, run[-1], gamma)[0] for run in runs], 1)  # (B, K)
+    kept = costs.argmin(1)  # (B,): the first of equal costs
+    pairs = torch.arange(B, device=kept.device)
+    return [torch.stack(poses, 1)[pairs, kept] for poses in zip(*runs)], kept
