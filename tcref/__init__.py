@@ -7,7 +7,8 @@ Consistency Loss*, CoRL 2020. Each equation of the paper has one home here:
 - ``tcref.camera``   pinhole projection, backprojection, intrinsics per pyramid level
 - ``tcref.warp``     warping reference pixels into the query, bilinear sampling
 - ``tcref.robust``   the Huber norm and its IRLS weight
-- ``tcref.align``    inverse-compositional Gauss-Newton, one level and the pyramid (and its guard)
+- ``tcref.align``    inverse-compositional Gauss-Newton, one level and the pyramid
+- ``tcref.guard``    the cost per valid pixel and the pyramid's guard (a deviation)
 - ``tcref.starts``   the pyramid from several starts, the best end kept (a deviation)
 - ``tcref.losses``   transform consistency and transform accuracy losses
 - ``tcref.net``      the DispNet-like feature + saliency network
@@ -17,3 +18,8 @@ Run ``python -m tcref --help`` for the command line.
 """
 
 __version__ = "0.1.0"
+
+# The paper's method as files that import only torch and each other (relative imports), to copy as they are
+# into a folder of one's own: SE(3), the camera and the warp, the Huber weight, the Gauss-Newton step's solve,
+# the reference registration (one level and the pyramid), the losses, and their argument checks.
+COPY_SET = ("checks.py", "se3.py", "camera.py", "warp.py", "robust.py", "solver.py", "align.py", "losses.py")

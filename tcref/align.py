@@ -54,25 +54,16 @@ recovery of known poses.)
 with the IRLS weight of ``tcref.robust.huber`` recomputed every iteration and validity as
 in ``tcref.warp`` (positive depth, in front of the query camera, inside the query).
 
-**Image gradients** of :math:`F_r` by central differences,
-:math:`\partial_x F(x) = (F(x+1) - F(x-1))/2` (one-sided at the border,
-``torch.gradient``): :math:`J_u` is the derivative of :math:`F_r` read bilinearly at the
-moved point :math:`\pi_{K_r}(\exp(\delta) p_u)`, whose slope jumps at the pixel centre
-:math:`u` itself, and the central difference is the mean of the two one-sided slopes there,
-with no half-pixel shift; a smoothing stencil (Sobel) would be the gradient of a blurred
-image the iteration never reads.
+**Image gradients** of :math:`F_r` by central differences (one-sided at the border,
+``torch.gradient``): the mean of the two one-sided slopes of the bilinear image at the pixel
+centre, where :math:`J_u` is taken, with no half-pixel shift (a Sobel stencil would be the
+gradient of a blurred image the iteration never reads).
 
-**Deviation from the paper's pure Gauss-Newton**, for degenerate systems only: the
-solve uses :math:`H + \lambda I` with :math:`\lambda = 10^{-6}\,\mathrm{tr}(H)/6`, which
-changes a well-conditioned step by about :math:`10^{-6}\,\mathrm{cond}(H)` of itself. An
-empty system (all weights zero, textureless, no valid depth: :math:`H = 0`, hence
-:math:`g = 0`) gives :math:`\delta = 0`; a rank-deficient one gives the minimum-norm
-step, which moves only the observable directions; a non-finite one gives
-:math:`\delta = 0`. The pose never becomes NaN or Inf (see ``tcref.solver.solve``). And a step
-that would move the reference pixels by more than a quarter of the image size (RMS) is
-shortened to that (``tcref.solver.limit_step``): a linearisation is never valid that far, and a
-nearly textureless system (early in training) would otherwise throw the pose
-kilometres away in one step. For a step of a well-posed system it never binds.
+**Deviations from the paper's pure Gauss-Newton** (``tcref.solver``, which derives them): the solve
+damps :math:`H` by :math:`10^{-6}\,\mathrm{tr}(H)/6` (an empty or non-finite system gives
+:math:`\delta = 0`, a rank-deficient one the minimum-norm step), and a step that would move the
+reference pixels by more than a quarter of the image (RMS) is shortened to that. Neither changes
+the step of a well-posed system measurably; together they keep every pose finite.
 
 **Two backends** (the ``backend`` argument of :func:`align`). ``"reference"`` runs
 :func:`reference_iterations`, these equations as tensor operations, differentiated by
@@ -82,39 +73,34 @@ runs the same arithmetic as compiled CPU loops with an analytic backward pass
 pixels per iteration instead of a dozen tensor operations, equal to the reference to
 rounding (``tests/test_unrolled.py``). ``"auto"`` (the default) takes the compiled loops
 where they can run (CPU float32/float64 tensors, no gradient of the depth or the
-intrinsics) and the reference elsewhere (CUDA, gradients of the depth or the intrinsics).
-Second derivatives (``create_graph=True``) need ``backend="reference"``: the compiled
-backward pass is not itself differentiable, and says so.
+intrinsics) and the reference elsewhere (CUDA, gradients of the depth or the intrinsics,
+or a copy of this file without ``unrolled.py`` beside it). The compiled backend (and numba)
+is imported at its first use, never by ``import tcref.align``. Second derivatives
+(``create_graph=True``) need ``backend="reference"``: the compiled backward pass is not itself
+differentiable, and says so. Both backends solve the 6×6 system and update the pose in
+float64 and round each pose to the features' dtype.
 
-**Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting
-from the last estimate of the coarser one; intrinsics from
-``tcref.camera.scale_intrinsics``, depth from :func:`depth_pyramid`.
+**Inputs from outside tcref** (:func:`check_inputs`, for both backends). The query may have
+another size than the reference (validity is "inside the *query*"). Depth that is not finite
+(NaN, inf: holes of a stereo or a depth sensor) counts as invalid, like 0. Features, saliency
+and ``T_init`` must be finite, and ``K`` a pinhole matrix without skew
+(``tcref.camera.check_intrinsics``): anything else is a ``ValueError`` naming the argument.
 
-**The guard** (``align_pyramid(..., guard=True)``; a deviation from the paper, off by default).
-A coarse level's cost has its own minima, and from any start the pyramid's two coarsest levels
-(40×24 and 20×12 px at 160×96) walk to them: started *at the truth*, a trained network keeps
-about as many pairs within 0.25 m as it reaches from the identity. The guard keeps level :math:`l`'s result :math:`T'` (for :math:`l \geq 1`) only where it does not
-raise the cost per valid pixel at the next finer level,
-
-.. math::
-    \bar E_{l-1}(T') \leq \bar E_{l-1}(T), \qquad
-    \bar E_l(T) = E_l(T) / |V_l(T)|,
-
-with :math:`T` the pose the level started from (:func:`mean_cost`); elsewhere the level stays at
-:math:`T`. Per valid pixel, because a pose that moves the reference out of view lowers the sum.
-With it the truth stays put for far more pairs and a start near the truth is kept, while from
-the identity it relocalizes about as many as without it (measured on the validation town in
-``data_small/models/validation/guarded_pyramid.txt``): a guard for a good prior, and what lets
-several starts stay apart (``tcref.starts``).
+**Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting from the
+last estimate of the coarser one (:func:`align_pyramid`). The guard (``tcref.guard``) and several
+starts (``tcref.starts``) are not the paper's and live outside this file.
 """
+
+import importlib
+import importlib.util
 
 import torch
 import torch.nn.functional as F
 
-from tcref import camera, se3, unrolled, warp
-from tcref.checks import check_batch, check_image, check_tensor
-from tcref.robust import huber
-from tcref.solver import DAMPING, MAX_STEP, limit_step, solve, step_metric
+from . import camera, se3, warp
+from .checks import check_batch, check_image, check_tensor
+from .robust import huber
+from .solver import DAMPING, MAX_STEP, limit_step, solve, step_metric
 
 GAMMA = 0.1  # Huber threshold, in feature units (intensity in [0, 1] for raw images)
 BACKENDS = ("auto", "reference", "compiled")  # how align runs a level's iterations (see align)
@@ -123,8 +109,7 @@ BACKENDS = ("auto", "reference", "compiled")  # how align runs a level's iterati
 def image_pyramid(image, levels=4):
     r"""Halve an image ``levels - 1`` times by 2×2 block averages; ``[0]`` is the input.
 
-    A 2×2 average puts each coarse pixel centre at the centre of its block, which is
-    the geometry of ``tcref.camera.scale_intrinsics``. For raw-intensity features.
+    Each coarse pixel centre is its block's centre: ``tcref.camera.scale_intrinsics``'s geometry.
 
     Args:
         image: ``(B, C, H, W)``.
@@ -143,25 +128,29 @@ def image_pyramid(image, levels=4):
 def depth_pyramid(depth, levels=4):
     r"""Halve a depth map ``levels - 1`` times without mixing valid and invalid pixels.
 
-    Each coarse pixel is the mean of the *valid* (positive) depths of its 2×2 block,
-    and 0 (invalid) where none is valid. (A block that straddles a depth edge gets a
-    depth between the two surfaces; the paper does not say how it reduced depth.)
+    Each coarse pixel is the mean of the *valid* (positive, finite) depths of its 2×2 block,
+    and 0 (invalid) where none is valid (the paper does not say how it reduced depth).
 
     Args:
-        depth: ``(B, 1, H, W)`` metres, 0 = invalid.
+        depth: ``(B, 1, H, W)`` metres; 0, negative or not finite = invalid.
         levels: number of levels, >= 1.
 
     Returns:
-        list of ``levels`` tensors ``(B, 1, H // 2^l, W // 2^l)``, finest first.
+        list of ``levels`` tensors ``(B, 1, H // 2^l, W // 2^l)``, finest first, 0 where invalid.
     """
     check_image(depth, "depth", channels=1)
-    pyramid = [depth]
+    pyramid = [valid_depth(depth)]
     for _ in range(levels - 1):
         valid = (pyramid[-1] > 0).to(depth.dtype)
         total = F.avg_pool2d(pyramid[-1] * valid, 2)  # (B, 1, H/2, W/2) sum / 4
         count = F.avg_pool2d(valid, 2)  # (B, 1, H/2, W/2) valid fraction
         pyramid.append(torch.where(count > 0, total / count.clamp(min=0.25), 0.0))
     return pyramid
+
+
+def valid_depth(depth):
+    """``depth`` with every pixel that is not a positive, finite depth set to 0 (invalid)."""
+    return torch.where(torch.isfinite(depth) & (depth > 0), depth, 0.0)
 
 
 def reference_jacobian(F_r, D_r, K_r):
@@ -203,8 +192,9 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
         \quad H = \sum_u w_u J_u^\top J_u, \quad g = \sum_u w_u J_u^\top r_u,
 
     :math:`\delta` = ``limit_step(solve(H, g))`` (``tcref.solver``) and
-    :math:`T \leftarrow T \exp(-\delta)`. Differentiable by autograd with respect to every
-    input, to any order. ``backend="reference"`` of :func:`align`.
+    :math:`T \leftarrow T \exp(-\delta)`, the solve and the update in float64 whatever the dtype
+    (the pose rounded to it). Differentiable by autograd with respect to every input, to any
+    order. ``backend="reference"`` of :func:`align`.
 
     Args:
         F_r ... K_q: as :func:`align`, checked, one dtype and device, saliency given.
@@ -221,11 +211,11 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
     J = reference_jacobian(F_r, D_r, K_r)  # (B, N, C, 6)
     JTJ = J.transpose(2, 3) @ J  # (B, N, 6, 6) J_u^T J_u
     J_rows = J.reshape(B, H * W * C, 6)  # the C rows of every J_u, stacked
-    metric = step_metric(warp.J_warp(camera.backproject(D_r, K_r), K_r), D_r)  # (B, 6, 6)
+    metric = step_metric(warp.J_warp(camera.backproject(D_r, K_r), K_r), D_r).double()  # (B, 6, 6)
     query = torch.cat([F_q, S_q], 1)  # (B, C+1, H_q, W_q): features and saliency sampled together
     iterates = []
     for _ in range(iterations):
-        uv, valid = warp.warp_coords(D_r, K_r, K_q, T)  # (B, H, W, 2), (B, 1, H, W)
+        uv, valid = warp.warp_coords(D_r, K_r, K_q, T, query_size=F_q.shape[-2:])  # (B, H, W, 2), (B, 1, H, W)
         sampled = warp.sample(query, uv)  # (B, C+1, H, W)
         residual = sampled[:, :C] - F_r  # (B, C, H, W)
         _, weight = huber(residual, gamma)  # (B, 1, H, W)
@@ -233,22 +223,23 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
         r = residual.reshape(B, C, H * W).transpose(1, 2)  # (B, N, C) r_u
         hessian = torch.einsum("bn,bnkl->bkl", w, JTJ)  # (B, 6, 6) H
         g = torch.einsum("bm,bmk->bk", (w[..., None] * r).reshape(B, -1), J_rows)  # (B, 6), over the N C rows
-        T = T @ se3.exp(-limit_step(solve(hessian, g, damping), metric, max_step * max(H, W)))
+        delta = limit_step(solve(hessian.double(), g.double(), damping), metric, max_step * max(H, W))  # (B, 6)
+        T = (T.double() @ se3.exp(-delta)).to(F_r.dtype)
         iterates.append(T)
     return iterates
 
 
-def _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
-    """Validate one level's inputs; fill in unit saliency and the identity ``T_init``; cast all to ``F_r``'s
-    dtype and device (differentiably)."""
+def check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
+    """Validate one level's inputs (``ValueError`` naming the argument); fill in unit saliency and the identity
+    ``T_init``; set depth that is not finite to 0 (:func:`valid_depth`); cast all to ``F_r``'s dtype and device
+    (differentiably). Returns ``F_q, S_r, S_q, D_r, K_r, K_q, T_init``."""
     check_image(F_r, "F_r")
     check_image(F_q, "F_q", channels=F_r.shape[1])
     B, _, H, W = F_r.shape
     S_r = torch.ones_like(F_r[:, :1]) if S_r is None else S_r
     S_q = torch.ones_like(F_q[:, :1]) if S_q is None else S_q
-    check_image(S_r, "S_r", channels=1)
-    check_image(S_q, "S_q", channels=1)
-    check_image(D_r, "D_r", channels=1)
+    for name, x in (("S_r", S_r), ("S_q", S_q), ("D_r", D_r)):
+        check_image(x, name, channels=1)
     for name, x, like in (("S_r", S_r, F_r), ("D_r", D_r, F_r), ("S_q", S_q, F_q)):
         if x.shape[-2:] != like.shape[-2:]:
             raise ValueError(f"{name}: expected size {tuple(like.shape[-2:])}, got {tuple(x.shape[-2:])}")
@@ -258,12 +249,25 @@ def _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
         check_tensor(x, name, shape)
         if x.dim() != 3:
             raise ValueError(f"{name}: expected shape (B, {shape[0]}, {shape[1]}), got {tuple(x.shape)}")
+    camera.check_intrinsics(K_r, "K_r")
+    camera.check_intrinsics(K_q, "K_q")
     for name, x in (("S_r", S_r), ("D_r", D_r), ("K_r", K_r), ("F_q", F_q), ("S_q", S_q),
                     ("K_q", K_q), ("T_init", T_init)):
         check_batch("F_r", F_r, name, x)
+    for name, x in (("F_r", F_r), ("S_r", S_r), ("F_q", F_q), ("S_q", S_q), ("T_init", T_init)):
+        bad = int((~torch.isfinite(x)).sum())
+        if bad:
+            raise ValueError(f"{name}: {bad} values are NaN or infinite; features, saliency and poses must be "
+                             "finite (mark pixels to ignore with depth 0 instead)")
     cast = dict(dtype=F_r.dtype, device=F_r.device)
-    return (F_q.to(**cast), S_r.to(**cast), S_q.to(**cast), D_r.to(**cast), K_r.to(**cast), K_q.to(**cast),
-            T_init.to(**cast))
+    return (F_q.to(**cast), S_r.to(**cast), S_q.to(**cast), valid_depth(D_r).to(**cast), K_r.to(**cast),
+            K_q.to(**cast), T_init.to(**cast))
+
+
+def _compiled_backend():
+    """``unrolled`` beside this file, imported at its first use (it loads numba); ``None`` in a copy without it."""
+    name = f"{__package__}.unrolled"
+    return importlib.import_module(name) if importlib.util.find_spec(name) is not None else None
 
 
 def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=GAMMA, backend="auto"):
@@ -277,9 +281,9 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
     Args:
         F_r: ``(B, C, H, W)`` reference features.
         S_r: ``(B, 1, H, W)`` reference saliency, or ``None`` for 1.
-        D_r: ``(B, 1, H, W)`` reference depth (metres, 0 = invalid).
-        K_r: ``(B, 3, 3)`` reference intrinsics at this level.
-        F_q: ``(B, C, H_q, W_q)`` query features.
+        D_r: ``(B, 1, H, W)`` reference depth (metres; 0, negative or not finite = invalid).
+        K_r: ``(B, 3, 3)`` reference intrinsics at this level (pinhole, no skew).
+        F_q: ``(B, C, H_q, W_q)`` query features (any size).
         S_q: ``(B, 1, H_q, W_q)`` query saliency, or ``None`` for 1.
         K_q: ``(B, 3, 3)`` query intrinsics at this level.
         T_init: ``(B, 4, 4)`` initial ``T_q_r``; ``None`` for the identity.
@@ -291,17 +295,24 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
 
     Returns:
         list of ``iterations`` poses ``T_q_r``, each ``(B, 4, 4)``, the k-th after k steps.
+
+    Raises:
+        ValueError: an argument of the wrong shape, non-finite features, saliency or ``T_init``,
+            or intrinsics with skew (:func:`check_inputs`).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
-    F_q, S_r, S_q, D_r, K_r, K_q, T = _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init)
-    if backend == "compiled" or (backend == "auto" and unrolled.supports(F_r, D_r, K_r, K_q)):
-        return unrolled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
+    F_q, S_r, S_q, D_r, K_r, K_q, T = check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init)
+    compiled = None if backend == "reference" else _compiled_backend()
+    if backend == "compiled" and compiled is None:
+        raise ValueError("backend='compiled': the compiled backend (unrolled.py) is not beside align.py")
+    if compiled is not None and (backend == "compiled" or compiled.supports(F_r, D_r, K_r, K_q)):
+        return compiled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
     return reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
 
 
 def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16, 12, 8, 4),
-                  gamma=GAMMA, backend="auto", guard=False):
+                  gamma=GAMMA, backend="auto", guard=None):
     r"""Coarse-to-fine registration over the feature pyramid (paper §4: 16, 12, 8, 4 iterations).
 
     Runs :func:`align` on levels ``L-1, ..., 0``, each starting from the last pose of the
@@ -309,18 +320,19 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
     :func:`depth_pyramid`.
 
     Args:
-        F_r, F_q: lists of ``L`` feature maps ``(B, C, H/2^l, W/2^l)``, ``[0]`` finest.
-        S_r, S_q: lists of ``L`` saliency maps ``(B, 1, H/2^l, W/2^l)``, or ``None`` for 1.
-        D_r: ``(B, 1, H, W)`` reference depth at level 0 (metres, 0 = invalid).
+        F_r, F_q: lists of ``L`` feature maps ``(B, C, H/2^l, W/2^l)`` and ``(B, C, H_q/2^l, W_q/2^l)``,
+            ``[0]`` finest.
+        S_r, S_q: lists of ``L`` saliency maps of those sizes, or ``None`` for 1.
+        D_r: ``(B, 1, H, W)`` reference depth at level 0 (metres; 0 or not finite = invalid).
         K_r, K_q: ``(B, 3, 3)`` intrinsics at level 0.
         T_init: ``(B, 4, 4)`` initial ``T_q_r``; ``None`` for the identity.
         iterations: ``L`` iteration counts, **coarsest level first**.
         gamma: Huber threshold, in feature units.
         backend: as :func:`align`.
-        guard: keep a level's result only where it does not raise :func:`mean_cost` at the next
-            finer level (module docstring); where it would, that level's iterates all equal the
-            pose it started from. The choice is not differentiated (gradients flow through the
-            kept pose).
+        guard: ``None`` (the paper's pyramid), or a rule ``guard(finer, start, end, gamma) -> (B,) bool``
+            applied after each level ``l >= 1``, with ``finer`` the next finer level's
+            ``(F_r, S_r, D_r, K_r, F_q, S_q, K_q)`` and the level's first and last pose: where it is
+            False, the level's iterates all equal ``start`` (``tcref.guard.cost_guard``, not the paper's).
 
     Returns:
         list of ``sum(iterations)`` poses ``T_q_r`` ``(B, 4, 4)``, coarsest level first.
@@ -331,41 +343,30 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
     for name, x in (("F_q", F_q), ("S_r", S_r), ("S_q", S_q), ("iterations", iterations)):
         if len(x) != levels:
             raise ValueError(f"{name}: expected {levels} levels like F_r, got {len(x)}")
+    if guard is not None and not callable(guard):
+        raise ValueError(f"guard: expected None or a function guard(finer, start, end, gamma) such as "
+                         f"tcref.guard.cost_guard, got {guard!r}")
     depths = depth_pyramid(D_r, levels)
-    iterates = []
-    for level in reversed(range(levels)):
+    inputs = []  # per level, finest first: the arguments of align
+    for level in range(levels):
         if depths[level].shape[-2:] != F_r[level].shape[-2:]:
             raise ValueError(f"F_r[{level}]: expected size {tuple(depths[level].shape[-2:])} "
                              f"(D_r halved {level} times), got {tuple(F_r[level].shape[-2:])}")
+        inputs.append((F_r[level], S_r[level], depths[level], camera.scale_intrinsics(K_r, level),
+                       F_q[level], S_q[level], camera.scale_intrinsics(K_q, level)))
+    iterates = []
+    for level in reversed(range(levels)):
         start = iterates[-1] if iterates else T_init
-        steps = align(F_r[level], S_r[level], depths[level], camera.scale_intrinsics(K_r, level),
-                      F_q[level], S_q[level], camera.scale_intrinsics(K_q, level), T_init=start,
-                      iterations=iterations[levels - 1 - level], gamma=gamma, backend=backend)
-        if guard and level > 0 and steps:
-            finer = (F_r[level - 1], S_r[level - 1], depths[level - 1], camera.scale_intrinsics(K_r, level - 1),
-                     F_q[level - 1], S_q[level - 1], camera.scale_intrinsics(K_q, level - 1))
+        steps = align(*inputs[level], T_init=start, iterations=iterations[levels - 1 - level], gamma=gamma,
+                      backend=backend)
+        if guard is not None and level > 0 and steps:
             if start is None:
                 start = torch.eye(4, dtype=steps[-1].dtype, device=steps[-1].device).expand_as(steps[-1])
             with torch.no_grad():
-                keep = mean_cost(*finer, steps[-1], gamma)[0] <= mean_cost(*finer, start, gamma)[0]  # (B,)
+                keep = guard(inputs[level - 1], start, steps[-1], gamma)  # (B,)
             steps = [torch.where(keep[:, None, None], T, start.to(T.dtype)) for T in steps]
         iterates += steps
     return iterates
-
-
-def mean_cost(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):
-    r"""The cost of Eq. (photometric-error) per valid pixel, :math:`E(T) / |V(T)|`, and :math:`|V(T)|`.
-
-    Args:
-        as :func:`photometric_error`.
-
-    Returns:
-        mean: ``(B,)``, ``inf`` where no pixel is valid. count: ``(B,)`` valid reference pixels
-        (positive depth, in front of the query, inside it; ``tcref.warp.warp_coords``).
-    """
-    cost, _, _, valid = _photometric_terms(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma)
-    count = valid.flatten(1).sum(1)  # (B,)
-    return torch.where(count > 0, cost / count.clamp(min=1), torch.inf), count
 
 
 def photometric_error(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):
@@ -383,15 +384,15 @@ def photometric_error(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):
         residual: ``(B, C, H, W)`` :math:`F_q(u') - F_r(u)`, 0 where invalid.
         weight: ``(B, 1, H, W)`` the solver's :math:`w_u` (saliency × Huber weight, 0 where invalid).
     """
-    cost, residual, weight, _ = _photometric_terms(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma)
+    cost, residual, weight, _ = photometric_terms(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma)
     return cost, residual, weight
 
 
-def _photometric_terms(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma):
+def photometric_terms(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma):
     """:func:`photometric_error`'s cost, residual and weight, and the valid mask ``(B, 1, H, W)`` they used."""
-    F_q, S_r, S_q, D_r, K_r, K_q, T_q_r = _check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r)
+    F_q, S_r, S_q, D_r, K_r, K_q, T_q_r = check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r)
     C = F_r.shape[1]
-    uv, valid = warp.warp_coords(D_r, K_r, K_q, T_q_r)  # (B, H, W, 2), (B, 1, H, W)
+    uv, valid = warp.warp_coords(D_r, K_r, K_q, T_q_r, query_size=F_q.shape[-2:])  # (B, H, W, 2), (B, 1, H, W)
     sampled = warp.sample(torch.cat([F_q, S_q], 1), uv)  # (B, C+1, H, W)
     residual = torch.where(valid, sampled[:, :C] - F_r, 0.0)  # (B, C, H, W)
     cost, weight = huber(residual, gamma)  # (B, 1, H, W) each

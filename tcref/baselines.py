@@ -40,6 +40,7 @@ import torch
 
 from tcref import align, confidence, starts as several_starts
 from tcref import handcrafted as handcrafted_features
+from tcref.guard import cost_guard
 
 ITERATIONS = (16, 12, 8, 4)  # Gauss-Newton iterations per level, coarsest first (paper §4)
 GRAY = (0.299, 0.587, 0.114)  # ITU-R BT.601 luma weights of R, G, B
@@ -170,16 +171,17 @@ def standardize(image):
 def direct_pose(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, iterations=ITERATIONS, T_init=None, with_scores=True,
                 guard=False, starts=None):
     """``align_pyramid`` of two feature pyramids from ``T_init`` (``None``: the identity), or
-    ``tcref.starts.align_from_starts`` from ``starts`` ``(K, 4, 4)``, with or without the ``guard``, as a method's
+    ``tcref.starts.align_from_starts`` from ``starts`` ``(K, 4, 4)``, with or without the guard (``tcref.guard``), as a method's
     ``(T_q_r float64, failed, scores)`` (``tcref.confidence.alignment_confidence``; ``{}`` without scores)."""
+    rule = cost_guard if guard else None
     if starts is None:
         iterates = align.align_pyramid(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, T_init=T_init, iterations=iterations,
-                                       guard=guard)
+                                       guard=rule)
     elif T_init is not None:
         raise ValueError("direct_pose: give T_init or starts, not both")
     else:
         iterates = several_starts.align_from_starts(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, starts,
-                                                    iterations=iterations, guard=guard)[0]
+                                                    iterations=iterations, guard=rule)[0]
     scores = {}
     if with_scores:
         scores = confidence.alignment_confidence(F_r[0], None if S_r is None else S_r[0], depth_r, K_r, F_q[0],

@@ -24,11 +24,30 @@ for :math:`p = (x, y, z)`: the subscript is the camera whose intrinsics :math:`K
 
 import torch
 
-from tcref.checks import check_image, check_tensor
+from .checks import check_image, check_tensor
 
 # Depths below this (metres) are clamped before dividing, so that a point behind or
 # at the camera yields a finite (and invalid, see tcref.warp) projection.
 MIN_DEPTH = 1e-6
+
+
+def check_intrinsics(K, name="K"):
+    """Check that ``K`` ``(..., 3, 3)`` is the pinhole matrix of this module: ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``
+    with finite entries and positive focal lengths. A skew or a last row other than ``[0, 0, 1]`` is not modelled
+    by :func:`project` and :func:`backproject`, which read only ``fx, fy, cx, cy`` (nor by the compiled backend):
+    ``tcref.align`` calls this on its inputs, so that such a ``K`` is an error there, not silently misread.
+
+    Raises:
+        ValueError: naming ``name`` and what was expected.
+    """
+    check_tensor(K, name, (3, 3))
+    K = K.detach()
+    zeros = K[..., [0, 1, 2, 2], [1, 0, 0, 1]]  # (..., 4) the skew, K[1, 0] and the last row's first two
+    if not (torch.isfinite(K).all() and (zeros == 0).all() and (K[..., 2, 2] == 1).all()
+            and (K[..., 0, 0] > 0).all() and (K[..., 1, 1] > 0).all()):
+        raise ValueError(f"{name}: expected finite pinhole intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with "
+                         f"fx, fy > 0 (no skew), got {K.reshape(-1, 3, 3)[0].tolist()}"
+                         + (f" (first of {K.reshape(-1, 3, 3).shape[0]})" if K.dim() > 2 else ""))
 
 
 def _fxfycxcy(K):

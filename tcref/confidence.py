@@ -7,7 +7,7 @@ refuse it (and keep the prior pose, or ask for another reference). Every score h
 sees (never the ground truth):
 
 - ``cost``: minus the final cost of Eq. (photometric-error) at level 0 per valid pixel,
-  :math:`-E(T^*) / |V(T^*)|` (``tcref.align.mean_cost``);
+  :math:`-E(T^*) / |V(T^*)|` (``tcref.guard.mean_cost``);
 - ``valid``: the share of reference pixels valid at the final pose (positive depth, in
   front of the query, inside it), :math:`|V(T^*)| / N`;
 - ``levels``: agreement between the pyramid's two finest levels, minus the distance (m)
@@ -24,7 +24,8 @@ only the most confident share of them is accepted.
 import numpy as np
 import torch
 
-from tcref import align, se3
+from tcref import se3
+from tcref.guard import mean_cost
 
 SHARES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)  # accepted shares of the coverage curve
 DIRECT_SCORES = ("cost", "valid", "levels")  # the scores of a direct alignment
@@ -46,7 +47,7 @@ def alignment_confidence(F_r, S_r, D_r, K_r, F_q, S_q, K_q, iterates, iterations
         dict ``cost``, ``valid``, ``levels`` of ``(B,)`` float64 tensors.
     """
     T = iterates[-1]  # (B, 4, 4)
-    mean, count = align.mean_cost(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T)  # (B,) each
+    mean, count = mean_cost(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T)  # (B,) each
     before_level_0 = len(iterates) - 1 - iterations[-1]  # index of level 1's last iterate
     T_level_1 = iterates[before_level_0] if before_level_0 >= 0 else torch.eye(4, dtype=T.dtype).expand_as(T)
     moved = (T.double() @ se3.inv(T_level_1.double()))[:, :3, 3].norm(dim=-1)  # (B,) metres

@@ -31,12 +31,17 @@ is the "ground truth" of the other. By default it is detached, so the gradient o
 each term flows only into the iterates being judged (the paper does not say; this
 keeps a term from pulling its own target). ``detach_final=False`` lets it flow
 into both.
+
+**Arguments by name.** The two losses take keyword arguments only, named after the paper's
+symbols, in the paper's order: ``transform_consistency_loss(T_q_r0=..., T_q_r1=..., T_r0_r1=...)``
+is :math:`L_c(T_{q,r_0}, T_{q,r_1})`. Swapping the two estimates changes the loss, so a
+positional call, which could swap them silently, is a ``TypeError``.
 """
 
 import torch
 
-from tcref import se3
-from tcref.checks import check_tensor
+from . import se3
+from .checks import check_tensor
 
 
 def _l1_log(T):
@@ -52,18 +57,18 @@ def _common_dtype(*poses):
     return [T.to(dtype) for T in poses]
 
 
-def transform_consistency_loss(T_r0_r1, T_q_r1, T_q_r0):
+def transform_consistency_loss(*, T_q_r0, T_q_r1, T_r0_r1):
     r"""Transform consistency, :math:`\|\log(\hat T_{r_0,r_1} T_{q,r_1}^{-1} T_{q,r_0})\|_1` (Eq. consistency-loss).
 
     Zero when the two estimates of the query pose agree in the frame of :math:`r_0`.
 
-    Args:
-        T_r0_r1: ``(B, 4, 4)`` known relative pose of the references.
-        T_q_r1: ``(B, 4, 4)`` estimate from aligning the query with :math:`r_1`.
-        T_q_r0: ``(B, 4, 4)`` estimate from aligning the query with :math:`r_0`.
+    Args (keyword only):
+        T_q_r0: ``(..., 4, 4)`` estimate from aligning the query with :math:`r_0`.
+        T_q_r1: ``(..., 4, 4)`` estimate from aligning the query with :math:`r_1`.
+        T_r0_r1: ``(..., 4, 4)`` known relative pose of the references.
 
     Returns:
-        ``(B,)`` metres + radians (see the module docstring), in the widest dtype of the inputs.
+        ``(...)`` metres + radians (see the module docstring), in the widest dtype of the inputs.
     """
     for name, T in (("T_r0_r1", T_r0_r1), ("T_q_r1", T_q_r1), ("T_q_r0", T_q_r0)):
         check_tensor(T, name, (4, 4))
@@ -71,17 +76,17 @@ def transform_consistency_loss(T_r0_r1, T_q_r1, T_q_r0):
     return _l1_log(T_r0_r1 @ se3.inv(T_q_r1) @ T_q_r0)
 
 
-def transform_accuracy_loss(T_r0_r1, T_r1_r0):
+def transform_accuracy_loss(*, T_r1_r0, T_r0_r1):
     r"""Transform accuracy, :math:`\|\log(\hat T_{r_0,r_1} T_{r_1,r_0})\|_1` (Eq. accuracy-loss).
 
     Zero when aligning :math:`r_1` to :math:`r_0` recovers the known relative pose.
 
-    Args:
-        T_r0_r1: ``(B, 4, 4)`` known relative pose of the references.
-        T_r1_r0: ``(B, 4, 4)`` estimate from aligning :math:`r_1` (as query) with :math:`r_0`.
+    Args (keyword only):
+        T_r1_r0: ``(..., 4, 4)`` estimate from aligning :math:`r_1` (as query) with :math:`r_0`.
+        T_r0_r1: ``(..., 4, 4)`` known relative pose of the references.
 
     Returns:
-        ``(B,)`` metres + radians, in the widest dtype of the inputs.
+        ``(...)`` metres + radians, in the widest dtype of the inputs.
     """
     check_tensor(T_r0_r1, "T_r0_r1", (4, 4))
     check_tensor(T_r1_r0, "T_r1_r0", (4, 4))
@@ -106,8 +111,9 @@ def total_loss(T_r0_r1, iterates_q_r0, iterates_q_r1, iterates_r1_r0, lam=1.0, d
         detach_final: treat :math:`T^*` as a constant (the default; see the module docstring).
 
     Returns:
-        dict of ``(B,)`` tensors: ``"total"``; the summed terms ``"consistency_r0"``
-        (:math:`\sum_k L_c(T^*_{q,r_0}, T^k_{q,r_1})`), ``"consistency_r1"``
+        dict of ``(B,)`` tensors: ``"total"``; the summed terms, each named after the alignment whose
+        iterates it judges (and, with ``detach_final``, the only one it sends gradient to):
+        ``"consistency_q_r1"`` (:math:`\sum_k L_c(T^*_{q,r_0}, T^k_{q,r_1})`), ``"consistency_q_r0"``
         (:math:`\sum_k L_c(T^k_{q,r_0}, T^*_{q,r_1})`), ``"accuracy"`` (:math:`\sum_k L_a`,
         without :math:`\lambda`); and the final iterates' ``"final_consistency"``
         (:math:`L_c(T^*_{q,r_0}, T^*_{q,r_1})`) and ``"final_accuracy"``.
@@ -119,7 +125,7 @@ def total_loss(T_r0_r1, iterates_q_r0, iterates_q_r1, iterates_r1_r0, lam=1.0, d
         raise ValueError("iterates_r1_r0: expected a non-empty list of (B, 4, 4) poses")
     T_r0_r1 = T_r0_r1.double()
     r1_r0 = torch.stack(iterates_r1_r0).double()  # (K, B, 4, 4)
-    accuracy = transform_accuracy_loss(T_r0_r1, r1_r0)  # (K, B)
+    accuracy = transform_accuracy_loss(T_r1_r0=r1_r0, T_r0_r1=T_r0_r1)  # (K, B)
     out = {"accuracy": accuracy.sum(0), "final_accuracy": accuracy[-1].detach()}
     out["total"] = lam * out["accuracy"]
     if iterates_q_r0 is not None:
@@ -127,8 +133,9 @@ def total_loss(T_r0_r1, iterates_q_r0, iterates_q_r1, iterates_r1_r0, lam=1.0, d
         q_r1 = torch.stack(iterates_q_r1).double()  # (K', B, 4, 4)
         final_q_r0 = q_r0[-1].detach() if detach_final else q_r0[-1]
         final_q_r1 = q_r1[-1].detach() if detach_final else q_r1[-1]
-        out["consistency_r0"] = transform_consistency_loss(T_r0_r1, q_r1, final_q_r0).sum(0)
-        out["consistency_r1"] = transform_consistency_loss(T_r0_r1, final_q_r1, q_r0).sum(0)
-        out["final_consistency"] = transform_consistency_loss(T_r0_r1, q_r1[-1], q_r0[-1]).detach()
-        out["total"] = out["total"] + out["consistency_r0"] + out["consistency_r1"]
+        out["consistency_q_r1"] = transform_consistency_loss(T_q_r0=final_q_r0, T_q_r1=q_r1, T_r0_r1=T_r0_r1).sum(0)
+        out["consistency_q_r0"] = transform_consistency_loss(T_q_r0=q_r0, T_q_r1=final_q_r1, T_r0_r1=T_r0_r1).sum(0)
+        out["final_consistency"] = transform_consistency_loss(T_q_r0=q_r0[-1], T_q_r1=q_r1[-1],
+                                                              T_r0_r1=T_r0_r1).detach()
+        out["total"] = out["total"] + out["consistency_q_r1"] + out["consistency_q_r0"]
     return out

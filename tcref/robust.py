@@ -23,7 +23,7 @@ sigmoid outputs of the network for learned features).
 
 import torch
 
-from tcref.checks import check_tensor
+from .checks import check_tensor
 
 
 def huber(r, gamma, dim=1):

@@ -32,7 +32,7 @@ import math
 
 import torch
 
-from tcref.checks import check_tensor
+from .checks import check_tensor
 
 # Below these angles (radians) the Taylor series (to theta^6) replace the closed forms.
 # There the series' truncation error (~theta^8 / 9!) is far below the cancellation

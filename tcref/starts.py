@@ -2,14 +2,14 @@ r"""Several starts: the registration pyramid from several poses, keeping per pai
 
 A deviation from the paper, which starts every registration at the identity. The plain
 pyramid ends where its coarse levels take it, whatever the start, so several starts would
-end alike; with the guard (``tcref.align.align_pyramid(..., guard=True)``) a start near the
+end alike; with the guard (``tcref.guard.cost_guard``) a start near the
 truth is kept, so starts spread over the likely poses stay apart. :func:`align_from_starts`
 runs the pyramid from each start and keeps, per pair, the end of lowest cost per valid pixel
 at level 0,
 
 .. math::
     k^* = \arg\min_k \bar E_0(T^{(k)}), \qquad \bar E_0(T) = E_0(T) / |V_0(T)|
-    \quad (\texttt{tcref.align.mean_cost}),
+    \quad (\texttt{tcref.guard.mean_cost}),
 
 the ``cost`` confidence of ``tcref.confidence``, which separates successes from failures best.
 :data:`START_GRID` holds the 9 starts that ``python -m tcref evaluate --multistart`` uses
@@ -19,8 +19,9 @@ the ``cost`` confidence of ``tcref.confidence``, which separates successes from 
 
 import torch
 
-from tcref.align import GAMMA, align_pyramid, mean_cost
+from tcref.align import GAMMA, align_pyramid
 from tcref.checks import check_tensor
+from tcref.guard import mean_cost
 
 
 def start_grid(across=(-0.8, 0.0, 0.8), along=(-1.5, 0.0, 1.5)):
@@ -40,9 +41,9 @@ START_GRID = start_grid()  # (9, 4, 4): the identity, then the other eight trans
 
 
 def align_from_starts(F_r, S_r, D_r, K_r, F_q, S_q, K_q, starts, iterations=(16, 12, 8, 4), gamma=GAMMA,
-                      backend="auto", guard=False):
+                      backend="auto", guard=None):
     r"""``tcref.align.align_pyramid`` from each of ``K`` starting poses; per pair, the run whose last pose has the
-    lowest ``tcref.align.mean_cost`` at level 0 (module docstring).
+    lowest ``tcref.guard.mean_cost`` at level 0 (module docstring).
 
     Args:
         as ``align_pyramid``, with ``starts`` ``(K, 4, 4)``: the starting poses ``T_q_r``, the same for

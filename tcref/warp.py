@@ -8,29 +8,31 @@ Every reference pixel :math:`u` with depth :math:`D_r(u)` lands in the query at
 the map of Eq. (photometric-error) of the paper. Pixel coordinates follow
 ``tcref.camera`` (pixel centres at integers, ``(x, y)`` order). A warped pixel is
 **valid** when its reference depth is positive, the point lies in front of the query
-camera, and it lands inside the query image, :math:`0 \le x' \le W-1`,
-:math:`0 \le y' \le H-1`, where all four bilinear neighbours exist.
+camera, and it lands inside the query image, :math:`0 \le x' \le W_q-1`,
+:math:`0 \le y' \le H_q-1`, where all four bilinear neighbours exist (the query may have
+another size than the reference).
 """
 
 import torch
 import torch.nn.functional as F
 
-from tcref import camera, se3
-from tcref.checks import check_batch, check_image, check_tensor
+from . import camera, se3
+from .checks import check_batch, check_image, check_tensor
 
 # Pixels this close outside the image (in pixels) still count as inside, so that the
 # border pixels of an identity warp do not flicker invalid with floating-point rounding.
 INSIDE_TOLERANCE = 1e-4
 
 
-def warp_coords(depth_r, K_r, K_q, T_q_r):
+def warp_coords(depth_r, K_r, K_q, T_q_r, query_size=None):
     r"""Where each reference pixel lands in the query: :math:`u' = \pi_{K_q}(T_{q,r} \pi_{K_r}^{-1}(u, D_r(u)))`.
 
     Args:
         depth_r: ``(B, 1, H, W)`` reference depth (metres, 0 = invalid).
         K_r: ``(B, 3, 3)`` reference intrinsics.
-        K_q: ``(B, 3, 3)`` query intrinsics (the query image is ``H × W`` too).
+        K_q: ``(B, 3, 3)`` query intrinsics.
         T_q_r: ``(B, 4, 4)`` pose mapping reference-frame points to the query frame.
+        query_size: ``(H_q, W_q)`` of the query image; ``None`` for the reference's ``(H, W)``.
 
     Returns:
         uv: ``(B, H, W, 2)`` query pixel coordinates ``(x, y)`` of every reference pixel.
@@ -43,12 +45,13 @@ def warp_coords(depth_r, K_r, K_q, T_q_r):
             raise ValueError(f"{name}: expected shape (B, {shape[0]}, {shape[1]}), got {tuple(x.shape)}")
         check_batch("depth_r", depth_r, name, x)
     B, _, H, W = depth_r.shape
+    H_q, W_q = (H, W) if query_size is None else query_size
     p_r = camera.backproject(depth_r, K_r)  # (B, H*W, 3)
     p_q = se3.act(T_q_r, p_r)  # (B, H*W, 3)
     uv = camera.project(p_q, K_q)  # (B, H*W, 2)
     x, y, e = uv[..., 0], uv[..., 1], INSIDE_TOLERANCE
-    inside = (x >= -e) & (x <= W - 1 + e) & (y >= -e) & (y <= H - 1 + e)
-    valid = (depth_r.reshape(B, -1) > 0) & (p_q[..., 2] > camera.MIN_DEPTH) & inside  # (B, H*W)
+    inside = (x >= -e) & (x <= W_q - 1 + e) & (y >= -e) & (y <= H_q - 1 + e)
+    valid = (depth_r.reshape(B, -1) > 0) & torch.isfinite(depth_r.reshape(B, -1)) & (p_q[..., 2] > camera.MIN_DEPTH) & inside  # (B, H*W)
     return uv.reshape(B, H, W, 2), valid.reshape(B, 1, H, W)
 
 

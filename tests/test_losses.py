@@ -26,8 +26,8 @@ def scipy_l1_log(M):
 
 def test_losses_match_scipy_logm():
     T_r0_r1, T_q_r1, T_q_r0, T_r1_r0 = (random_poses(8, seed) for seed in range(4))
-    consistency = transform_consistency_loss(T_r0_r1, T_q_r1, T_q_r0)
-    accuracy = transform_accuracy_loss(T_r0_r1, T_r1_r0)
+    consistency = transform_consistency_loss(T_q_r0=T_q_r0, T_q_r1=T_q_r1, T_r0_r1=T_r0_r1)
+    accuracy = transform_accuracy_loss(T_r1_r0=T_r1_r0, T_r0_r1=T_r0_r1)
     assert consistency.shape == accuracy.shape == (8,)
     for i in range(8):
         A, B, C, D = (T[i].numpy() for T in (T_r0_r1, T_q_r1, T_q_r0, T_r1_r0))
@@ -47,20 +47,20 @@ def test_zero_on_consistent_inputs_with_finite_gradients(dtype):
     T_r0_r1, T_q_r1, T_q_r0, T_r1_r0 = (T.to(dtype) for T in consistent_triplet())
     T_q_r1.requires_grad_(True)
     tolerance = {torch.float64: 1e-10, torch.float32: 1e-4}[dtype]
-    consistency = transform_consistency_loss(T_r0_r1, T_q_r1, T_q_r0)
+    consistency = transform_consistency_loss(T_q_r0=T_q_r0, T_q_r1=T_q_r1, T_r0_r1=T_r0_r1)
     assert consistency.abs().max() < tolerance
-    assert transform_accuracy_loss(T_r0_r1, T_r1_r0).abs().max() < tolerance
+    assert transform_accuracy_loss(T_r1_r0=T_r1_r0, T_r0_r1=T_r0_r1).abs().max() < tolerance
     consistency.sum().backward()
     assert torch.isfinite(T_q_r1.grad).all()
     # float64 relative poses (the dataset's) with float32 estimates (the solver's) promote to float64
-    assert transform_accuracy_loss(T_r0_r1.double(), T_r1_r0.float()).dtype == torch.float64
+    assert transform_accuracy_loss(T_r1_r0=T_r1_r0.float(), T_r0_r1=T_r0_r1.double()).dtype == torch.float64
 
 
 def test_nonzero_when_one_estimate_is_off():
     T_r0_r1, T_q_r1, T_q_r0, _ = consistent_triplet()
     offset = torch.tensor([0.3, 0, 0, 0, 0, 0], dtype=torch.float64)
     # T_r0_r1 T_q_r1^-1 (T_q_r0 exp(offset)) = exp(offset): 0.3 m, no rotation
-    loss = transform_consistency_loss(T_r0_r1, T_q_r1, T_q_r0 @ se3.exp(offset))
+    loss = transform_consistency_loss(T_q_r0=T_q_r0 @ se3.exp(offset), T_q_r1=T_q_r1, T_r0_r1=T_r0_r1)
     assert torch.allclose(loss, torch.full_like(loss, 0.3), atol=1e-9)
 
 
@@ -69,10 +69,10 @@ def test_gradcheck_with_respect_to_twists():
     xis = [(0.5 * torch.randn(3, 6, generator=g, dtype=torch.float64)).requires_grad_() for _ in range(3)]
 
     def consistency(a, b, c):
-        return transform_consistency_loss(se3.exp(a), se3.exp(b), se3.exp(c))
+        return transform_consistency_loss(T_q_r0=se3.exp(c), T_q_r1=se3.exp(b), T_r0_r1=se3.exp(a))
 
     def accuracy(a, b):
-        return transform_accuracy_loss(se3.exp(a), se3.exp(b))
+        return transform_accuracy_loss(T_r1_r0=se3.exp(b), T_r0_r1=se3.exp(a))
 
     assert torch.autograd.gradcheck(consistency, xis)
     assert torch.autograd.gradcheck(accuracy, xis[:2])
@@ -87,11 +87,11 @@ def test_total_loss_is_the_sum_of_eq_final_loss():
     T_r0_r1 = random_poses(2, 10)
     q_r0, q_r1, r1_r0 = iterates(1), iterates(2), iterates(3)
     out = total_loss(T_r0_r1, q_r0, q_r1, r1_r0, lam=10.0)
-    expected = sum(transform_consistency_loss(T_r0_r1, q_r1[k], q_r0[-1])
-                   + transform_consistency_loss(T_r0_r1, q_r1[-1], q_r0[k])
-                   + 10.0 * transform_accuracy_loss(T_r0_r1, r1_r0[k]) for k in range(5))
+    expected = sum(transform_consistency_loss(T_q_r0=q_r0[-1], T_q_r1=q_r1[k], T_r0_r1=T_r0_r1)
+                   + transform_consistency_loss(T_q_r0=q_r0[k], T_q_r1=q_r1[-1], T_r0_r1=T_r0_r1)
+                   + 10.0 * transform_accuracy_loss(T_r1_r0=r1_r0[k], T_r0_r1=T_r0_r1) for k in range(5))
     assert torch.allclose(out["total"], expected, atol=1e-12)
-    assert torch.allclose(out["final_accuracy"], transform_accuracy_loss(T_r0_r1, r1_r0[-1]))
+    assert torch.allclose(out["final_accuracy"], transform_accuracy_loss(T_r1_r0=r1_r0[-1], T_r0_r1=T_r0_r1))
     vo = total_loss(T_r0_r1, None, None, r1_r0, lam=10.0)
     assert set(vo) == {"total", "accuracy", "final_accuracy"}
     assert torch.allclose(vo["total"], 10 * out["accuracy"])
@@ -103,13 +103,13 @@ def test_final_estimates_detached_by_default():
     T_r0_r1 = random_poses(2, 10)
     xi = (0.3 * torch.randn(2, 2, 6, dtype=torch.float64)).requires_grad_()
 
-    def consistency_r0(detach_final):
+    def consistency_q_r1(detach_final):
         q_r0 = [se3.exp(xi[0]), se3.exp(xi[1])]  # the last one is T*_q_r0
         out = total_loss(T_r0_r1, q_r0, iterates(2, k=2), iterates(3, k=2), detach_final=detach_final)
-        return out["consistency_r0"]  # depends on the q-r0 alignment only through T*_q_r0
+        return out["consistency_q_r1"]  # depends on the q-r0 alignment only through T*_q_r0
 
-    assert not consistency_r0(True).requires_grad
-    (grad,) = torch.autograd.grad(consistency_r0(False).sum(), xi)
+    assert not consistency_q_r1(True).requires_grad
+    (grad,) = torch.autograd.grad(consistency_q_r1(False).sum(), xi)
     assert grad[0].abs().sum() == 0 and grad[1].abs().sum() > 0
 
 

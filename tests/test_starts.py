@@ -33,7 +33,7 @@ def test_align_from_starts_keeps_the_run_of_lowest_cost():
     runs = [align.align_pyramid(*args, T_init=start.expand(2, 4, 4)) for start in poses]
     assert errors(runs[0][-1], T_true)[0][0] > 0.25 and errors(runs[2][-1], T_true)[0][0] > 0.25  # the others fail
     level_0 = (args[0][0], None, args[2], args[3], args[4][0], None, args[6])
-    costs = torch.stack([align.mean_cost(*level_0, run[-1])[0] for run in runs], 1)
+    costs = torch.stack([mean_cost(*level_0, run[-1])[0] for run in runs], 1)
     assert torch.equal(kept, costs.argmin(1))
     assert all(torch.equal(T[b], runs[k][i][b]) for i, T in enumerate(iterates) for b, k in enumerate(kept.tolist()))
     with pytest.raises(ValueError, match="starts"):
