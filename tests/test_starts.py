@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from tcref import align, se3, starts
+from tcref.guard import mean_cost
 from tcref.bench import analytic_scene
 from test_align import errors, pyramid_args
 

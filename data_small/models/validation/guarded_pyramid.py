@@ -1,4 +1,4 @@
-"""What the pyramid's guard (tcref.align, align_pyramid(..., guard=True)) does with a prior: within 0.25 m on a
+"""What the pyramid's guard (tcref.guard, align_pyramid(..., guard=cost_guard)) does with a prior: within 0.25 m on a
 town's test pairs when the pyramid starts a fraction a of the way from the truth to the identity (a = 0: at the
 truth, the ceiling; a = 1: the identity, the paper's start), T_init = exp((1 - a) log T_q_r), unguarded and guarded.
 Run from the repository root: python data_small/models/validation/guarded_pyramid.py TOWN CHECKPOINT..."""
@@ -11,6 +11,7 @@ from tcref import align, se3
 from tcref.baselines import network_outputs
 from tcref.data import PairDataset
 from tcref.evaluate import collate_frames
+from tcref.guard import cost_guard
 from tcref.metrics import pose_errors
 from tcref.net import FeatureSaliencyNet
 
@@ -31,7 +32,8 @@ for path in sys.argv[2:]:
             F_r, S_r, F_q, S_q = network_outputs(net, r["rgb"], q["rgb"])
             for (guard, a), out in t_m.items():
                 T = align.align_pyramid(F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float(),
-                                        T_init=se3.exp((1 - a) * se3.log(T_true)).float(), guard=guard)[-1]
+                                        T_init=se3.exp((1 - a) * se3.log(T_true)).float(),
+                                        guard=cost_guard if guard else None)[-1]
                 out += pose_errors(T.double(), T_true)[0].tolist()
     for guard in (False, True):
         cells = [np.array(t_m[guard, a]) <= 0.25 for a in FRACTIONS]

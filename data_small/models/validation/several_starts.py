@@ -13,6 +13,7 @@ from tcref.baselines import network_outputs
 from tcref.starts import START_GRID
 from tcref.data import PairDataset
 from tcref.evaluate import collate_frames
+from tcref.guard import cost_guard, mean_cost
 from tcref.metrics import pose_errors
 from tcref.net import FeatureSaliencyNet
 
@@ -31,9 +32,10 @@ with torch.no_grad():
         F_r, S_r, F_q, S_q = network_outputs(net, r["rgb"], q["rgb"])
         args = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
         for guard in (False, True):
-            ends = [align.align_pyramid(*args, T_init=T.float().expand(len(items), 4, 4), guard=guard)[-1] for T in START_GRID]
+            ends = [align.align_pyramid(*args, T_init=T.float().expand(len(items), 4, 4), guard=cost_guard if guard else None)[-1]
+                    for T in START_GRID]
             t_m[guard].append(torch.stack([pose_errors(T.double(), T_true)[0] for T in ends], 1))
-            cost[guard].append(torch.stack([align.mean_cost(F_r[0], S_r[0], args[2], args[3], F_q[0], S_q[0], args[6], T)[0]
+            cost[guard].append(torch.stack([mean_cost(F_r[0], S_r[0], args[2], args[3], F_q[0], S_q[0], args[6], T)[0]
                                             for T in ends], 1))
 print(f"# {sys.argv[1]}, {sys.argv[2]}: {len(pairs)} pairs ({night.sum()} with a night frame); within 0.25 m, "
       "the end kept by its cost (night) / by the truth")
