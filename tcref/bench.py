@@ -1,8 +1,9 @@
 r"""``python -m tcref bench``: how fast a registration runs, as JSON.
 
-Each measurement is a function ``(args) -> dict`` listed in ``MEASUREMENTS``; ``main``
-runs them in order, prints each result and writes all of them to ``--out``
-(atomically). Adding a measurement is writing one such function and listing it.
+Each measurement is a function ``(args) -> dict`` here, listed in ``tcref.bench_cli.MEASUREMENTS``
+(the command line, which imports this module only when it runs); its ``main`` runs them in order,
+prints each result and writes all of them to ``--out`` (atomically). Adding a measurement is
+writing one such function and listing it.
 
 - ``registration``: median milliseconds per registration of :func:`tcref.align.align_pyramid`
   (160×96, 16/12/8/4 iterations) for B = 1 and 8, C = 1 and 16, 1 and 2 threads, with
@@ -20,17 +21,14 @@ The inputs are :func:`analytic_scene`, a pair that is exactly consistent under t
 warp, so the timed work is that of a converging registration.
 """
 
-import os
 import statistics
 import time
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch.utils.data import default_collate
 
 from tcref import align, se3, warp
-from tcref.files import check_output, write_json
 from tcref.starts import START_GRID, align_from_starts
 
 FAR = 1e6  # metres: the depth at which exact_reference draws pixels without depth
@@ -219,13 +217,13 @@ def measure_registration_backward(args):
     return rows
 
 
-def training_throughput(root="data_small", loss="full", triplets=4, device="cpu", iterations=(16, 12, 8, 4),
+def training_throughput(root, loss="full", triplets=4, device="cpu", iterations=(16, 12, 8, 4),
                         backend="auto"):
     """Training speed in triplets per second: forward, three alignments, loss, backward.
 
     Times one accumulated optimizer step (``tcref.train_step.train_step``) of ``triplets``
-    triplets (micro-batches of 1) of the default network on the first training triplets,
-    after one warm-up triplet, with the solver ``backend`` (``tcref.align.align``).
+    triplets (micro-batches of 1) of the default network on the first training triplets of the
+    dataset at ``root``, after one warm-up triplet, with the solver ``backend`` (``tcref.align.align``).
     """
     from tcref.data import TripletDataset
     from tcref.net import FeatureSaliencyNet
@@ -254,42 +252,11 @@ def measure_training(args):
     for threads in args.threads:
         torch.set_num_threads(threads)
         for loss in ("full", "vo"):
-            rate = training_throughput(loss=loss)
-            rate_plain = training_throughput(loss=loss, backend="reference")
+            rate = training_throughput(args.data, loss=loss)
+            rate_plain = training_throughput(args.data, loss=loss, backend="reference")
             rows.append(dict(threads=threads, loss=loss, triplets_per_second=round(rate, 3),
                              reference_triplets_per_second=round(rate_plain, 3),
                              speedup=round(rate / rate_plain, 2)))
             print(f"training      threads={threads} loss={loss:4s}: {rate:6.2f} triplets/s "
                   f"(reference {rate_plain:6.2f}, {rate / rate_plain:.1f}x)", flush=True)
     return rows
-
-
-MEASUREMENTS = {  # name -> function(args) -> JSON-serialisable result; run in this order
-    "registration": measure_registration,
-    "registration_backward": measure_registration_backward,
-    "guard_and_starts": measure_guard_and_starts,
-    "training": measure_training,
-}
-
-
-def configure_parser(parser):
-    parser.add_argument("--out", type=Path, default=Path("bench.json"), help="JSON file to write")
-    parser.add_argument("--only", nargs="+", choices=list(MEASUREMENTS), help="run only these measurements")
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch.set_num_threads values")
-    parser.add_argument("--repeats", type=int, default=15, help="timed runs per configuration (median)")
-    parser.add_argument("--baseline-repeats", type=int, default=5,
-                        help="timed runs of the reference backend (it is slower)")
-
-
-def main(args):
-    if min(args.threads) < 1 or args.repeats < 1 or args.baseline_repeats < 1:
-        raise ValueError("--threads, --repeats and --baseline-repeats must be positive")
-    check_output(args.out, "--out")
-    results = dict(torch=torch.__version__, cpu_count=os.cpu_count(), image_size=[160, 96],
-                   iterations=[16, 12, 8, 4], dtype="float32")
-    for name in args.only or MEASUREMENTS:
-        results[name] = MEASUREMENTS[name](args)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(args.out, results, indent=2)
-    print(f"wrote {args.out}")
-    return 0

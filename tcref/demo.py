@@ -12,24 +12,12 @@ that keeps it under a minute on 2 CPU cores; ``evaluate`` runs them all.
 import time
 from pathlib import Path
 
-import torch
-
-from tcref import evaluate, floats, report
-from tcref.files import check_output
+from tcref.files import bundled_root, check_output
 
 PAIRS = 80  # test pairs the demo evaluates, spread evenly over the 240 (None: all of them)
 TRIPLETS = 80  # test triplets for the relative pose error (the same spread: their (r0, q) are the pairs)
 THREADS = 1  # torch threads: the tensors are small; on a busy 2-core machine 2 threads ran 5x slower
 OUT = "demo_out"  # the folder the demo writes, relative to the working directory (git-ignored)
-
-
-def bundled_root():
-    """``data_small/`` in the working directory if it has one, else the one beside the package."""
-    here = Path("data_small")
-    if (here / "manifest.json").is_file():
-        return here
-    beside = Path(__file__).resolve().parent.parent / "data_small"
-    return beside if (beside / "manifest.json").is_file() else here
 
 
 def configure_parser(parser):
@@ -41,6 +29,10 @@ def configure_parser(parser):
 
 
 def main(args):
+    import torch  # here, not above: --help needs neither torch nor the solver
+
+    from tcref import evaluate, floats, report
+
     start = time.perf_counter()
     report.use_file_backend()
     torch.set_num_threads(args.threads)

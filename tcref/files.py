@@ -5,11 +5,12 @@ Every file tcref writes — checkpoints, results, benchmarks — goes to a tempo
 beside its destination, which is then renamed over it (``os.replace`` is atomic on one
 file system). :func:`check_output` runs before a command starts its work, so that a
 wrong ``--out`` fails at once, not after the work; :func:`read_checkpoint` is the one
-place that opens a checkpoint.
+place that opens a checkpoint; :func:`bundled_root` finds the bundled dataset from any folder.
 """
 
 import json
 import os
+import tempfile
 import zipfile
 from pathlib import Path
 
@@ -45,8 +46,20 @@ def check_output(path, option, folder=False):
         parent = parent.parent
     if not parent.is_dir():
         raise ValueError(f"{option} {path}: {parent} is a file, so nothing can be written below it")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(f"{option} {path}: the folder {parent} is not writable here")
+    try:  # os.access says yes to root everywhere, /proc included: create a file there
+        tempfile.TemporaryFile(dir=parent).close()
+    except OSError:
+        raise ValueError(f"{option} {path}: the folder {parent} is not writable here") from None
+
+
+def bundled_root():
+    """``data_small/`` in the working directory if it has one, else the one beside the package
+    (which may not exist: the caller checks its ``manifest.json``)."""
+    here = Path("data_small")
+    if (here / "manifest.json").is_file():
+        return here
+    beside = Path(__file__).resolve().parent.parent / "data_small"
+    return beside if (beside / "manifest.json").is_file() else here
 
 
 TRAIN_CHECKPOINT = "a checkpoint written by python -m tcref train"

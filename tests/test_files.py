@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tcref.files import check_output, read_checkpoint, write_json
+from tcref.files import bundled_root, check_output, read_checkpoint, write_json
 from tcref.net import FeatureSaliencyNet
 
 BUNDLED = Path(__file__).resolve().parents[1] / "data_small" / "models" / "ours.pt"
@@ -86,6 +86,14 @@ def test_check_output(tmp_path):
     if unwritable.is_dir() and not os.access(unwritable, os.W_OK):
         with pytest.raises(ValueError, match="--out /proc/1/new/bench.json: the folder /proc/1 is not writable"):
             check_output(unwritable / "new" / "bench.json", "--out")
+    if Path("/proc").is_dir():  # os.access says root may write there; creating a file says no
+        with pytest.raises(ValueError, match="--out /proc/forbidden.json: the folder /proc is not writable"):
+            check_output("/proc/forbidden.json", "--out")
+
+
+def test_bundled_root_is_found_from_any_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert bundled_root() == BUNDLED.parents[1] and (bundled_root() / "manifest.json").is_file()
 
 
 def test_write_json_replaces_the_file_whole(tmp_path):
