@@ -1,7 +1,8 @@
 """The command line: ``python -m tcref <command> [--help]``.
 
-Each command lives in the module that owns its work; that module provides
-``configure_parser(parser)`` and ``main(args) -> int``. A mistake in the user's
+Each command has a module that provides ``configure_parser(parser)`` and ``main(args) -> int``:
+the module that owns its work, or a ``*_cli`` module beside it where that one imports torch,
+so that ``<command> --help`` answers without importing torch or the solver. A mistake in the user's
 input (a missing file, a wrong shape, a folder that would be overwritten) ends in one
 line naming what is wrong and exit status 2, not a traceback.
 """
@@ -12,9 +13,9 @@ import sys
 
 COMMANDS = {  # command -> (module, one-line help)
     "demo": ("tcref.demo", "relocalize the bundled test pairs with every method; print the table"),
-    "train": ("tcref.train", "train the feature + saliency network (the paper's schedule)"),
+    "train": ("tcref.train_cli", "train the feature + saliency network (the paper's schedule)"),
     "evaluate": ("tcref.evaluate", "the relocalization benchmark: results.json and plots"),
-    "bench": ("tcref.bench", "speed: ms per registration, triplets/s of training (JSON)"),
+    "bench": ("tcref.bench_cli", "speed: ms per registration, triplets/s of training (JSON)"),
     "make-data": ("tcref.synth.cli", "render the bundled dataset data_small/ from a seed"),
 }
 

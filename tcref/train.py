@@ -1,4 +1,4 @@
-r"""The training loop and its command line, ``python -m tcref train``: the paper's schedule.
+r"""The training loop of ``python -m tcref train`` (its command line: ``tcref.train_cli``): the paper's schedule.
 
 Every optimizer step is one ``tcref.train_step.optimizer_step`` over the micro-batches of
 the triplet stream; what it back-propagates is the ``--loss``'s (:data:`PHASES`): Eq.
@@ -28,8 +28,10 @@ start's regression onto hand-made features (``warmstart``, ``tcref.warmstart``, 
 **Recipes.** Each checkpoint records its run's settings and the chain of runs its weights
 came from (``tcref.train_recipe``); ``--recipe CHECKPOINT`` reruns that chain.
 
-**Checkpoints** are written atomically (``tcref.files.write_atomically``) every
-``--checkpoint-every`` steps and at the end; ``--resume`` continues from the last one and
+**Checkpoints** are written atomically (``tcref.files.write_atomically``) before the first step,
+every ``--checkpoint-every`` steps and at the end, so that a run stopped at any time can be
+resumed; a run refuses an existing ``--out`` or log unless ``--force`` (start again) or
+``--resume``, which continues from the last checkpoint and
 gives the parameters an uninterrupted run would have had (same data order, same optimizer
 state); ``--resume --steps N`` of a run stopped at step ``N`` finishes it there. A
 finished checkpoint keeps only the network (no optimizer state), to stay small.
@@ -41,7 +43,7 @@ its share of every mini-batch (``tcref.train_step``).
 
 import csv
 import math
-import os
+import sys
 import time
 from functools import partial
 from pathlib import Path
@@ -59,6 +61,7 @@ from tcref.net import CHECKPOINT_KIND, LEVELS, SMALL_WIDTHS, FeatureSaliencyNet
 from tcref.train_objective import ITERATIONS, backward_triplets
 from tcref.train_recipe import chain, differences, read_training, run_chain
 from tcref.train_step import optimizer_step
+from tcref.train_cli import configure_parser  # noqa: F401 (train's parser, as the notebooks build it)
 
 EFFECTIVE_BATCH = 16  # triplets per optimizer step (paper: gradient accumulation)
 COARSE_SALIENCY = tuple(f"saliency_heads.{level}." for level in (LEVELS - 2, LEVELS - 1))  # --coarse-saliency-lr
@@ -131,45 +134,6 @@ def save_atomically(obj, path):
     write_atomically(path, lambda tmp: torch.save(obj, tmp))
 
 
-def configure_parser(parser):
-    parser.add_argument("--data", default="data_small", help="dataset root, or several joined by commas, whose "
-                        "training triplets are pooled (default: %(default)s)")
-    parser.add_argument("--out", required=True, help="checkpoint to write, e.g. data_small/models/ours.pt")
-    parser.add_argument("--log", help="CSV log of every term per step (default: --out with .csv)")
-    parser.add_argument("--recipe", metavar="CHECKPOINT", help="rerun the recipe of this checkpoint, every run of its "
-                        "chain from random weights (the earlier ones to --out's name with _part1, _part2, ...)")
-    parser.add_argument("--loss", choices=list(PHASES), help="full: Ours (default); vo: Ours (VO); "
-                        "warmstart: phase 0, regression onto hand-made features")
-    parser.add_argument("--steps", type=int, help="optimizer steps in all (default: 2 epochs)")
-    parser.add_argument("--epoch-triplets", type=int, help="triplets of the initialisation epoch (default: all; "
-                        "0: none, every step at the later learning rate and lambda)")
-    parser.add_argument("--lr", metavar="LR[,LR_LATER]", help="Adam's learning rate: the initialisation epoch's "
-                        "and the later one, or one for every step (default: 1e-4,1e-5; warmstart: 1e-3)")
-    parser.add_argument("--lam", metavar="LAM[,LAM_LATER]", help="lambda of the accuracy term, likewise "
-                        "(default: 10,1; warmstart: none)")
-    parser.add_argument("--init", metavar="CHECKPOINT", help="start from this checkpoint's weights (e.g. Ours (VO)) "
-                        "with a fresh optimizer, instead of random weights")
-    parser.add_argument("--coarse-saliency-lr", type=float, metavar="K", help="multiply the learning rate of the "
-                        "saliency heads of the two coarsest levels by K (default: 1, the paper's)")
-    parser.add_argument("--triplet-weight", choices=["loss", "unit"],
-                        help="loss: the gradient of the mean loss (the paper, default); unit: the mean of each "
-                        "triplet's gradient scaled to unit norm at the network's outputs")
-    parser.add_argument("--micro-batch", type=int, help="triplets per forward pass (default: 1)")
-    parser.add_argument("--iterations", help="iterations per level, coarsest first (default: 16,12,8,4)")
-    parser.add_argument("--widths", help=f"encoder channels (default: {','.join(map(str, SMALL_WIDTHS))})")
-    parser.add_argument("--seed", type=int, help="of the weights and the triplet order (default: 0)")
-    parser.add_argument("--device", default="cpu", help="cpu (default) or cuda")
-    parser.add_argument("--threads", type=int, help="torch CPU threads per process")
-    parser.add_argument("--checkpoint-every", type=int, default=10, help="steps between checkpoints")
-    parser.add_argument("--max-minutes", type=float, help="stop (and checkpoint) after this wall time")
-    parser.add_argument("--resume", action="store_true", help="continue from --out")
-    parser.add_argument("--val-data", metavar="DIR", help="a validation town (python -m tcref make-data --seed N "
-                        "--out DIR): its test pairs are relocalized every --val-every steps and logged (val_*)")
-    parser.add_argument("--val-every", type=int, default=25, help="steps between validations (default: %(default)s)")
-    parser.add_argument("--val-pairs", type=int, default=48, help="validation pairs, evenly spread (default: %(default)s)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
 def parse_list(text, name, kind=int, lengths=None):
     """``"a,b,..."`` as a tuple of ``kind``, of one of ``lengths`` entries if given."""
     try:
@@ -191,32 +155,6 @@ def _phase_values(text, name, default, loss):
     if not all(math.isfinite(v) and (v > 0 or (v == 0 and name == "--lam")) for v in values):
         raise ValueError(f"{name}: expected {'non-negative' if name == '--lam' else 'positive'} numbers, got {text!r}")
     return values
-
-
-def main(args):
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
-    try:
-        device = torch.device(args.device)
-    except RuntimeError:
-        raise ValueError(f"--device: expected cpu or cuda, got {args.device!r}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available here; use --device cpu")
-    if distributed:
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-        if device.type == "cuda":
-            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
-    try:
-        dataset = training_triplets(args.data)
-        if args.recipe:
-            return run_chain(args, lambda part: train_run(part, device, rank, world, dataset))
-        train_run(args, device, rank, world, dataset)
-        return 0
-    finally:
-        if distributed:
-            dist.destroy_process_group()
 
 
 def training_triplets(data):
@@ -245,8 +183,9 @@ def train_run(args, device, rank, world, dataset):
     coarse_saliency_lr = 1.0 if args.coarse_saliency_lr is None else args.coarse_saliency_lr
     if not (math.isfinite(coarse_saliency_lr) and coarse_saliency_lr > 0):
         raise ValueError(f"--coarse-saliency-lr: expected a positive multiplier, got {coarse_saliency_lr}")
-    if (args.steps is not None and args.steps < 1) or args.checkpoint_every < 1:
-        raise ValueError("--steps and --checkpoint-every: expected positive integers")
+    for option, value in (("--steps", args.steps), ("--checkpoint-every", args.checkpoint_every)):
+        if value is not None and value < 1:
+            raise ValueError(f"{option}: expected a positive integer, got {value}")
     if triplet_weight not in phase.triplet_weights:
         raise ValueError(f"--triplet-weight {triplet_weight}: only for the alignment losses (full, vo), not {loss}")
     if micro_batch < 1:
@@ -269,6 +208,13 @@ def train_run(args, device, rank, world, dataset):
     log_path = Path(args.log or Path(args.out).with_suffix(".csv"))
     check_output(args.out, "--out")
     check_output(log_path, "--log")
+    existing = [str(path) for path in (Path(args.out), log_path) if path.exists()]
+    if existing and not (args.resume or args.force):
+        raise FileExistsError(f"--out {args.out}: {' and '.join(existing)} already exist; --force replaces them, "
+                              f"--resume continues the run")
+    if loss == "full" and not (args.init or args.resume) and rank == 0:
+        print("warning: the full loss from random weights diverges; start from the warm start, "
+              "--init data_small/models/warmstart.pt (README, Training)", file=sys.stderr)
 
     torch.manual_seed(seed)
     net = FeatureSaliencyNet(widths).to(device)
@@ -330,6 +276,8 @@ def train_run(args, device, rank, world, dataset):
     log_rows = []
     if rank == 0:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        if not args.resume:  # before the log's first row: a run stopped at any step can --resume
+            save(finished=False)
         if args.resume and log_path.exists():  # drop rows logged after the checkpoint
             with open(log_path) as f:
                 log_rows = [row for row in csv.DictReader(f) if int(row["step"]) < progress["step"]]

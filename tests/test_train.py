@@ -18,7 +18,7 @@ import pytest
 import torch
 from torch.utils.data import default_collate
 
-from tcref import se3, train, warp
+from tcref import se3, train, train_cli, warp
 from tcref.net import FeatureSaliencyNet
 
 DATA = Path(__file__).resolve().parents[1] / "data_small"
@@ -129,7 +129,7 @@ def test_init_starts_from_a_checkpoint_and_epoch_zero_skips_the_initialisation_e
     change = [(first["model"][k] - second["model"][k]).abs().max().item() for k in weights]
     assert 0 < max(change) <= 2e-5  # one Adam step of lr 1e-5 away from the --init weights
     with pytest.raises(ValueError, match="--init"):
-        run_main(tmp_path / "b", dataset, "--widths", "4,4,4,4,4", "--init", init)
+        run_main(tmp_path / "b", dataset, "--widths", "4,4,4,4,4", "--init", init, "--force")
     args = parse_options(tmp_path / "b", "--epoch-triplets", "0", "--init", init)
     args.steps = None
     with pytest.raises(ValueError, match="--epoch-triplets"):
@@ -151,7 +151,7 @@ def test_coarse_saliency_lr_steps_the_two_coarsest_saliency_heads_k_times_as_far
     coarse = [k for k in change if k.startswith(("saliency_heads.2.", "saliency_heads.3."))]
     assert len(coarse) == 4 and all(0.5e-2 < change[k] <= 1.0002e-2 for k in coarse), change
     assert all(change[k] <= 1.02e-4 for k in change if k not in coarse)  # the float32 rounding of weights near 1
-    run_main(tmp_path / "b", dataset, "--iterations", "1,1,1,1", "--max-minutes", "0")
+    run_main(tmp_path / "b", dataset, "--iterations", "1,1,1,1", "--max-minutes", "0", "--force")
     with pytest.raises(ValueError, match=r"other settings \(coarse_saliency_lr\)"):
         run_main(tmp_path / "b", dataset, "--iterations", "1,1,1,1", "--coarse-saliency-lr", "10", "--resume")
 
@@ -236,7 +236,7 @@ def test_lr_and_lam_give_the_phases_values_and_the_recipe_records_them(tmp_path)
         assert [(float(row["lr"]), float(row["lam"])) for row in log] == expected
         recipe = checkpoint["train"]["recipe"]
         assert (recipe["lr"], recipe["lam"]) == tuple(tuple(dict.fromkeys(v)) for v in zip(*expected))
-    run_main(tmp_path / "0", dataset, "--iterations", "1,1,1,1", "--max-minutes", "0")
+    run_main(tmp_path / "0", dataset, "--iterations", "1,1,1,1", "--max-minutes", "0", "--force")
     with pytest.raises(ValueError, match=r"other settings \(lr\)"):
         run_main(tmp_path / "0", dataset, "--iterations", "1,1,1,1", "--lr", "1e-4", "--resume")
 
@@ -258,7 +258,9 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
             (["--coarse-saliency-lr", "0"], "--coarse-saliency-lr: expected a positive multiplier, got 0.0"),
             (["--loss", "warmstart", "--lam", "10"], "--lam: --loss warmstart has no lambda"),
             (["--recipe", str(DATA / "models" / "ours.pt"), "--steps", "3"], "--recipe sets --steps"),
-            (["--iterations", "4,4"], "--iterations: expected 4 values, got '4,4'")]:
+            (["--iterations", "4,4"], "--iterations: expected 4 values, got '4,4'"),
+            (["--steps", "0"], "--steps: expected a positive integer, got 0"),
+            (["--checkpoint-every", "0"], "--checkpoint-every: expected a positive integer, got 0")]:
         assert main(out + options) == 2, options
         error = capsys.readouterr().err
         assert error.count("\n") == 1 and message in error, (options, error)
@@ -295,3 +297,38 @@ def test_data_pools_the_training_triplets_of_several_towns():
     assert last["sequence_q"] == same["sequence_q"] and torch.equal(last["q"]["rgb"], same["q"]["rgb"])
     with pytest.raises(ValueError, match="--data: expected a dataset root"):
         train.training_triplets(",")
+
+
+def test_an_existing_out_is_replaced_only_with_force_and_a_run_stopped_before_its_first_step_resumes(
+        tmp_path, capsys, monkeypatch):
+    """--out and its log are refused without --force or --resume; the checkpoint written before the first
+    step lets a run killed during it resume to the uninterrupted parameters; random weights with the full
+    loss warn (one line) that they diverge."""
+    dataset = PlaneTriplets(24)
+    (tmp_path / "a").mkdir()
+    uninterrupted, _ = run_main(tmp_path / "a", dataset)
+    assert "warning: the full loss from random weights diverges" in capsys.readouterr().err
+    with pytest.raises(FileExistsError, match="--out .*net.pt .*net.csv already exist; --force"):
+        run_main(tmp_path / "a", dataset)
+    run_main(tmp_path / "a", dataset, "--force", "--steps", "1")
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "optimizer_step", killed)
+    with pytest.raises(KeyboardInterrupt):
+        run_main(tmp_path / "b", dataset)
+    monkeypatch.undo()
+    assert torch.load(tmp_path / "b" / "net.pt", weights_only=True)["train"]["progress"]["step"] == 0
+    resumed, log = run_main(tmp_path / "b", dataset, "--resume", finishes=True)
+    assert len(log) == 3
+    for key, value in uninterrupted["model"].items():
+        assert torch.equal(value, resumed["model"][key]), key
+
+
+def test_train_defaults_to_one_thread_and_its_help_says_so():
+    parser = argparse.ArgumentParser()
+    train_cli.configure_parser(parser)
+    assert parser.parse_args(["--out", "x.pt"]).threads == 1
+    assert "(default: 1;" in " ".join(parser.format_help().split())
+    assert list(train_cli.LOSSES) == list(train.PHASES)
