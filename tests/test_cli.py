@@ -4,12 +4,14 @@ settings."""
 
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from tcref import __main__ as cli
-from tcref import demo
+from tcref import bench, demo, evaluate
 from test_files import BUNDLED, NOT_CHECKPOINTS, not_a_checkpoint
 
 DATA = str(BUNDLED.parents[1])
@@ -90,9 +92,36 @@ def test_demo_prints_its_float_settings_before_the_work(tmp_path, capsys, monkey
     def stop(*args, **kwargs):
         raise ValueError("stopped before the benchmark")
 
-    monkeypatch.setattr(demo.evaluate, "load_networks", lambda paths: {})  # (loading is tested above)
-    monkeypatch.setattr(demo.evaluate, "run_benchmark", stop)
+    monkeypatch.setattr(evaluate, "load_networks", lambda paths: {})  # (loading is tested above)
+    monkeypatch.setattr(evaluate, "run_benchmark", stop)
     assert cli.main(["demo", "--out", str(tmp_path / "out"), "--quiet"]) == 2
     printed = capsys.readouterr()
     assert printed.out.startswith("float settings: torch ") and "1 thread," in printed.out
     assert "stopped before the benchmark" in printed.err
+
+
+def test_bench_finds_the_bundled_data_from_any_folder_and_checks_its_inputs_first(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    seen = []
+    monkeypatch.setattr(bench, "measure_training", lambda args: seen.append(args.data) or [])
+    assert cli.main(["bench", "--only", "training", "--out", "b.json"]) == 0
+    assert (seen[0] / "manifest.json").is_file() and json.loads((tmp_path / "b.json").read_text())["training"] == []
+    capsys.readouterr()
+    for argv, names in [(["--data", "nowhere"], ["--data", "nowhere", "manifest.json"]),
+                        (["--out", "/proc/forbidden.json"], ["--out", "/proc/forbidden.json", "not writable"])]:
+        assert cli.main(["bench", "--only", "training", *argv]) == 2, argv
+        one_line_error(capsys, *names)
+    assert len(seen) == 1  # refused before measuring
+
+
+def test_help_states_defaults_and_imports_no_torch():
+    """``<command> --help`` answers without importing torch (which takes seconds), and bench's help
+    gives its defaults and how long it runs."""
+    for command in ("train", "bench", "demo", "make-data"):
+        probe = (f"import sys\nfrom tcref import __main__\ntry:\n    __main__.main([{command!r}, '--help'])\n"
+                 f"except SystemExit:\n    pass\nprint('torch' in sys.modules, file=sys.stderr)")
+        result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+        assert result.stderr.strip() == "False", (command, result.stderr)
+        if command == "bench":
+            text = " ".join(result.stdout.split())
+            assert "(default: bench.json)" in text and "(default: 15)" in text and "minutes" in text
