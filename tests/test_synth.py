@@ -157,11 +157,13 @@ def test_make_data_is_deterministic_refuses_to_overwrite_and_keeps_models(tmp_pa
     writer.generate(first, seed=3, size="tiny", workers=1, progress=False)
     (second / "models").mkdir(parents=True)
     (second / "models" / "net.pt").write_bytes(b"checkpoint")
+    (second / "notes.txt").write_text("a user's file")  # --force replaces only what make-data writes
     assert cli(["make-data", "--size", "tiny", "--out", str(second)]) == 2  # not empty, no --force
     assert "not empty" in capsys.readouterr().err
     writer.generate(second, seed=3, size="tiny", workers=1, force=True, progress=False)
     files = sorted(p.relative_to(first) for p in first.rglob("*") if p.is_file())
     assert len(files) > 20 and (second / "models" / "net.pt").read_bytes() == b"checkpoint"
+    assert (second / "notes.txt").read_text() == "a user's file"
     _, mismatch, errors = filecmp.cmpfiles(first, second, [str(f) for f in files], shallow=False)
     assert not mismatch and not errors
     assert sorted(tmp_path.iterdir()) == [first, second]  # no temporary folder left behind

@@ -1,7 +1,7 @@
 """``python -m tcref make-data``: render the bundled dataset (``data_small/``) from a seed.
 
     python -m tcref make-data                               # data_small/ from seed 0 (refuses to overwrite)
-    python -m tcref make-data --out data_small --force      # rebuild it in place (keeps models/)
+    python -m tcref make-data --out data_small --force      # rebuild it in place (keeps models/, any other file)
     python -m tcref make-data --size tiny --out /tmp/tiny   # a few frames, for tests
     python -m tcref make-data --seed 3 --scale 2 --out val_town_x2   # 320x192 images (not bundled)
 
@@ -20,7 +20,8 @@ def configure_parser(parser):
     parser.add_argument("--seed", type=int, default=0, help="seed of the dataset (default 0)")
     parser.add_argument("--out", default="data_small", help="folder to write (default data_small)")
     parser.add_argument("--force", action="store_true",
-                        help="replace --out if it is not empty (its models/ folder is kept)")
+                        help="write into --out if it is not empty: replace the files and folders make-data writes, "
+                             "keep every other one (models/, your own)")
     parser.add_argument("--size", choices=sorted(writer.SIZES), default="bundled",
                         help="bundled: data_small as shipped; tiny: a few frames, for tests (default bundled)")
     parser.add_argument("--scale", type=int, default=1,

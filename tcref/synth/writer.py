@@ -19,7 +19,7 @@ Every random choice comes from ``numpy.random.default_rng`` seeded with the data
 seed and the traversal and frame numbers, and every frame is rendered on its own, so a
 seed gives byte-identical files whatever the number of worker processes (on one machine
 and library version). The folder is written under a temporary name next to ``out`` and
-renamed when complete.
+renamed when complete (with ``force``, its entries are moved into ``out``).
 """
 
 import json
@@ -42,7 +42,6 @@ DEPTH_SCALE = 0.001  # m per unit of the 16-bit depth PNGs
 MAX_STORED_DEPTH = 65535 * DEPTH_SCALE  # m, farther true depths are stored as 0
 ERROR_BINS = np.linspace(0, 1, 1001)  # bins of the SGM depth's relative error (0.1%), for the statistics
 TEST_TOWN_OFFSET = 10_000  # the test town's seed is the dataset's seed + this
-KEPT = "models"  # a sub-folder of `out` that --force keeps (the trained checkpoints)
 
 
 @dataclass(frozen=True)
@@ -186,8 +185,9 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True,
     """Render the dataset into the folder ``out``.
 
     Args:
-        out: target folder; must not exist or be empty, unless ``force`` (then it is
-            replaced, but a ``models/`` sub-folder in it is kept).
+        out: target folder; must not exist or be empty, unless ``force``: then each file and
+            folder written here replaces the one of its name in ``out``, and every other
+            one in ``out`` (a ``models/`` folder of checkpoints, a user's notes) stays.
         seed: int, the dataset's seed.
         size: ``"bundled"`` (data_small) or ``"tiny"`` (a few frames, for tests).
         workers: processes rendering in parallel (1: render in this process).
@@ -202,7 +202,7 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True,
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not force:
-        raise FileExistsError(f"--out {out}: folder is not empty (use --force to replace it)")
+        raise FileExistsError(f"--out {out}: folder is not empty (--force replaces the files make-data writes there)")
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
     traversals = plan(seed, size, scale)
@@ -214,11 +214,16 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True,
     try:
         poses, errors = _render_all(tmp, traversals, counts, workers, progress)
         manifest = _write_index(tmp, seed, size, scale, traversals, poses, errors)
-        if out.exists():
-            if (out / KEPT).is_dir():
-                shutil.move(str(out / KEPT), str(tmp / KEPT))
-            shutil.rmtree(out)
-        os.rename(tmp, out)
+        if out.exists():  # --force: replace what this wrote, entry by entry, and leave the rest (models/)
+            for entry in sorted(tmp.iterdir()):
+                old = out / entry.name
+                if old.is_dir():
+                    shutil.rmtree(old)
+                elif old.exists():
+                    old.unlink()
+                os.rename(entry, old)
+        else:
+            os.rename(tmp, out)
     finally:
         _cache.clear()
         if tmp.exists():
