@@ -30,6 +30,7 @@ from torch.utils.data import default_collate
 
 from tcref import align, se3, warp
 from tcref.starts import START_GRID, align_from_starts
+from tcref.guard import cost_guard
 
 FAR = 1e6  # metres: the depth at which exact_reference draws pixels without depth
 
@@ -147,8 +148,8 @@ def _guard_and_starts(args, threads):
     torch.set_num_threads(threads)
     inputs, _ = _pyramid_inputs(8, 16)
     runs = {"plain": lambda: align.align_pyramid(*inputs),
-            "guarded": lambda: align.align_pyramid(*inputs, guard=True),
-            "9_starts_guarded": lambda: align_from_starts(*inputs, START_GRID, guard=True)}
+            "guarded": lambda: align.align_pyramid(*inputs, guard=cost_guard),
+            "9_starts_guarded": lambda: align_from_starts(*inputs, START_GRID, guard=cost_guard)}
     times = {name: [] for name in runs}
     with torch.no_grad():
         for run in runs.values():  # warm-up

@@ -24,9 +24,8 @@ for the paper's network (full width, frozen encoder).
 **Padding.** Every 3×3 convolution pads by reflection, not with zeros (as torchvision's
 VGG-16 does; the weights are the same either way). Zero padding draws a frame of strong
 feature edges along the image border, fixed in image coordinates: the solver then finds its
-best match at the identity and barely moves (measured on data_small with the untrained
-network: a few centimetres after 40 iterations, under 10 cm in notebook 07, against metres with reflection), so training has no
-signal to start from. With pretrained VGG-16 features the frame matters less; a random or
+best match at the identity and barely moves (the measurement is in ``data_small/models/README.md``,
+"Deviations from the paper"), so training has no signal to start from. With pretrained VGG-16 features the frame matters less; a random or
 small encoder needs the reflection (Monodepth2 pads by reflection for similar reasons).
 
 **Input**: ``(B, 3, H, W)`` RGB in [0, 1], H and W multiples of 16 and at least 32 (four
@@ -157,9 +156,8 @@ class FeatureSaliencyNet(nn.Module):
             raise ValueError(f"image: height and width must be multiples of 16 and at least 32 (the "
                              f"encoder pools 4 times), got H × W = {H} × {W}; crop or resize it, e.g. to "
                              f"{max(32, H // 16 * 16)} × {max(32, W // 16 * 16)}")
-        # Channels-last activations: the CPU convolutions (oneDNN) and their backward run ~1.5x faster
-        # (160×96, 12 images, one thread). Other kernels, other float32 rounding: outputs move by up to
-        # 5e-5 (median 3e-6) from the contiguous layout's, measured on the bundled checkpoint.
+        # Channels-last activations: faster CPU convolutions (oneDNN) and backward passes (other kernels, so the
+        # last float32 digits differ from the contiguous layout's).
         normalised = ((image - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
         skips = self.encoder(normalised)  # 5 maps, full .. 1/16
         x = skips[LEVELS]  # (B, widths[4], H/16, W/16)

@@ -67,7 +67,7 @@ EFFECTIVE_BATCH = 16  # triplets per optimizer step (paper: gradient accumulatio
 COARSE_SALIENCY = tuple(f"saliency_heads.{level}." for level in (LEVELS - 2, LEVELS - 1))  # --coarse-saliency-lr
 LR_INIT, LAMBDA_INIT = 1e-4, 10.0  # the first ("initialisation") epoch
 LR, LAMBDA = 1e-5, 1.0  # afterwards
-LOG_FIELDS = ["step", "epoch", "lr", "lam", "total", "consistency_r0", "consistency_r1", "accuracy",
+LOG_FIELDS = ["step", "epoch", "lr", "lam", "total", "consistency_q_r1", "consistency_q_r0", "accuracy",
               "final_consistency", "final_accuracy", "grad_norm", "skipped_steps", "elapsed_s",
               "val_success@0.25", "val_median_t_m", "val_auc@1m",
               "val_ceiling@0.25"]  # val_*: on --val-data, every --val-every steps (ceiling: started at the truth)

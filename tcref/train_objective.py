@@ -15,9 +15,8 @@ query poses of a triplet are never touched.
 
 **Per-triplet unit gradients** (:func:`backward_unit_triplets`, ``--triplet-weight unit``).
 Under the gradient clip of ``tcref.train_step`` the direction of a step is, in effect, the
-gradient of its one worst triplet: the norms of single steps' gradients span five orders of
-magnitude (part 2 of the previous bundle's Ours, with the mean loss: median 1.8e3, largest
-1.1e8), because a triplet whose alignment is close to diverging has an ill-conditioned solver
+gradient of its one worst triplet: the norms of single steps' gradients span orders of
+magnitude (``data_small/models/README.md``, "Deviations from the paper"), because a triplet whose alignment is close to diverging has an ill-conditioned solver
 Jacobian. ``unit`` computes each triplet's gradient at the network's outputs (every level's
 features and saliency of its images), divides it by its norm and only then back-propagates
 through the network, so that every triplet of a step has one vote. The default, ``loss``, is
@@ -69,8 +68,7 @@ def align_triplet(net, batch, loss="full", iterations=ITERATIONS, outputs=None, 
     B = batch["r0"]["rgb"].shape[0]
     features, saliency = net(triplet_images(batch, loss)) if outputs is None else outputs  # one BatchNorm batch
     # One split per level, not a slice per frame: the backward of a split writes the frames' gradients into
-    # one tensor, where each slice's would fill a whole zero tensor of its own (measured: 66 -> 40 ms for the
-    # gather's forward and backward at level 0, 12 images).
+    # one tensor, where each slice's would fill a whole zero tensor of its own.
     features, saliency = ([x.split(B) for x in xs] for xs in (features, saliency))
     F = {f: [x[i] for x in features] for i, f in enumerate(frames)}
     S = {f: [x[i] for x in saliency] for i, f in enumerate(frames)}

@@ -6,10 +6,9 @@ losses (``tcref.train_objective``); the warm start's is ``tcref.warmstart.warmst
 
 **Gradient clipping (a deviation).** The gradient of a step is rescaled to norm at most
 ``MAX_GRAD_NORM``. The paper does not mention it, but through 40 unrolled Gauss-Newton
-iterations one triplet whose alignment diverges gives a gradient 100× the others (measured
-on data_small: norms from 5e4 to 1.2e7 in the first steps); unclipped, it inflates Adam's
-second-moment estimate, whose memory is ~1000 steps, and training stalls (no progress over
-the first 80 steps of Ours (VO)). Adam is invariant to the scale of the gradient, so the
+iterations one triplet whose alignment diverges gives a gradient orders of magnitude above the
+others (``data_small/models/README.md``, "Deviations from the paper"); unclipped, it inflates
+Adam's second-moment estimate, whose memory is ~1000 steps, and training stalls. Adam is invariant to the scale of the gradient, so the
 value of the bound only matters relative to the norms of typical steps.
 
 **Robustness.** A step whose loss or gradient is non-finite on any process is skipped:

@@ -36,8 +36,7 @@ OTHER_CHANNELS = 0.5  # the value of the feature channels beyond the hand-made o
 LR = 1e-3  # Adam's learning rate of the warm start
 FRAMES = ("r0", "r1", "q")  # the images of a triplet it regresses
 # The warm start steps once per micro-batch (no accumulation to 16 triplets): a regression
-# wants many small steps. Measured: 64 steps of 16 triplets (22 CPU-minutes) learned only the
-# targets' means (RMS error 0.29 at level 0, the targets' own spread 0.28).
+# wants many small steps (data_small/models/README.md, "Deviations from the paper").
 
 
 def warmstart_targets(rgb, levels=4):

@@ -19,9 +19,8 @@ operations (a division, a floor, indexed loads, a square root): one loop doing a
 per pixel waits on that chain, and its branches and many stores keep the compiler from
 vectorising it. Split into loops that each do one thing over all pixels, without branches
 and over planar ``(·, N)`` arrays, the warp and the weights vectorise across pixels and the
-samples across channels. Measured on one core, in one run (160×96, 16 channels, a 16/12/8/4-
-iteration registration as ``python -m tcref bench`` times it): 67 ms with one fused loop per
-pixel, 13 ms with the phases.
+samples across channels, several times faster than one fused loop per pixel (``python -m tcref
+bench`` times a registration).
 
 **Layouts.** Features are pixel-major, ``(B, H, W, C)`` (a pixel's channels side by side:
 what the samples read), the per-pixel constants (:class:`Constants`) and the arrays of an
@@ -44,8 +43,8 @@ results move by rounding, not more (float32 iterates within 5e-6 of the referenc
 the notebooks a second time with the loops built for a generic x86-64 CPU,
 ``NUMBA_CPU_NAME=generic``, to show that no stored output does).
 
-The first call in a process compiles (measured: 25 s for float32, 17 s for float64; cached in
-``tcref/compiled/__pycache__`` for the next processes, ~1 s to load; ``tcref.compiled.jit``).
+The first call in a process compiles (about half a minute), cached for the next processes
+(``tcref.compiled.jit``).
 """
 
 from collections import namedtuple
