@@ -72,10 +72,12 @@ def collate_frames(frames):
             for field in ("rgb", "depth", "K", "labels", "T_w_c")}
 
 
-def _frame_key(sequence, frame):
-    """A frame's identity: its sequence and its (unique) camera position, in mm."""
-    position = np.asarray(frame["T_w_c"], dtype=np.float64)[:3, 3]
-    return (sequence,) + tuple(np.round(position * 1000).astype(int).tolist())
+def frame_keys(row):
+    """The frames of a row of ``PairDataset.pairs`` ``(sequence_r, r, sequence_q, q)`` or of
+    ``TripletDataset.triplets`` ``(sequence_r, r0, r1, sequence_q, q)``, each as ``(sequence, index)``:
+    a frame's identity in the benchmark (not its pose: a car that stands still films two frames at one pose)."""
+    sequence_r, *references, sequence_q, q = row
+    return [(sequence_r, index) for index in references] + [(sequence_q, q)]
 
 
 def ceiling_schedules(iterations=baselines.ITERATIONS):
@@ -201,10 +203,10 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     conditions_r, conditions_q, saliency = [], [], {m: {} for m in methods if m in networks}
     done = {m: {} for m in methods}  # (frame key r, frame key q) -> T_q_r of every registration made
     for start in range(0, len(pair_ids), batch_size):
-        items = [pairs[i] for i in pair_ids[start:start + batch_size]]
+        batch = pair_ids[start:start + batch_size]
+        items = [pairs[i] for i in batch]
         r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
-        keys = [(_frame_key(item["sequence_r"], item["r"]), _frame_key(item["sequence_q"], item["q"]))
-                for item in items]
+        keys = [tuple(frame_keys(pairs.pairs[i])) for i in batch]  # (key r, key q)
         T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
         for key, error in zip(("t_m", "r_deg"), pose_errors(torch.eye(4, dtype=torch.float64).expand_as(T_true), T_true)):
             start_errors[key] += error.tolist()
@@ -220,10 +222,10 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
             for key, T_end in from_truth.get(name, {}).items():
                 ceiling[name][key] += pose_errors(T_end, T_true)[0].tolist()
             if S_r is not None:  # relative saliency of each distinct frame, once
-                for frames, S, side in ((r, S_r, "r"), (q, S_q, "q")):
+                for frames, S, side in ((r, S_r, 0), (q, S_q, 1)):
                     ratios = relative_saliency(S, frames["labels"], CLASSES.values())
-                    for b, item in enumerate(items):
-                        saliency[name].setdefault(_frame_key(item[f"sequence_{side}"], item[side]), ratios[b])
+                    for b, key in enumerate(keys):
+                        saliency[name].setdefault(key[side], ratios[b])
         conditions_r += [item["condition_r"] for item in items]
         conditions_q += [item["condition_q"] for item in items]
         bar.update(len(items))
@@ -232,11 +234,12 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     loop, loop_truth = {m: [] for m in methods}, {m: [] for m in methods}  # E, and e_t of T*_q_r0
     triplet_conditions_r, triplet_conditions_q = [], []
     for start in range(0, len(triplet_ids), batch_size):
-        items = [triplets[i] for i in triplet_ids[start:start + batch_size]]
+        batch = triplet_ids[start:start + batch_size]
+        items = [triplets[i] for i in batch]
         keys, wanted = [], {}  # per item (key r0, key r1); registrations to run, key -> (r, q)
-        for item in items:
-            key_q = _frame_key(item["sequence_q"], item["q"])
-            keys.append([(_frame_key(item["sequence_r"], item[side]), key_q) for side in ("r0", "r1")])
+        for i, item in zip(batch, items):
+            key_r0, key_r1, key_q = frame_keys(triplets.triplets[i])
+            keys.append([(key_r0, key_q), (key_r1, key_q)])
             for side, key in zip(("r0", "r1"), keys[-1]):
                 if key not in done[methods[0]]:
                     wanted[key] = (item[side], item["q"])

@@ -39,11 +39,13 @@ def test_cli_rejects_negative_counts(tmp_path, capsys):
 
 
 class FakeData:
-    """Stands in for ``tcref.data``: pairs and triplets of tcref.bench.analytic_scene."""
+    """Stands in for ``tcref.data``: pairs and triplets of tcref.bench.analytic_scene; ``stopped``: the
+    reference frames, three different images, all at one camera pose (a car standing still)."""
 
     conditions = ["sunny", "night", "snow"]
 
-    def __init__(self):
+    def __init__(self, stopped=False):
+        self.stopped = stopped
         T = se3.exp(torch.tensor([[0.2, 0.0, 0.3, 0.0, 0.03, 0.0], [-0.1, 0.05, 0.2, 0.01, -0.02, 0.0],
                                   [0.0, 0.1, -0.3, 0.0, 0.0, 0.02]], dtype=torch.float64))
         identity = torch.eye(4, dtype=torch.float64)[None]
@@ -60,7 +62,7 @@ class FakeData:
     def frame(self, i, side):
         s = self.scene
         T_w_c = torch.eye(4, dtype=torch.float64)
-        T_w_c[0, 3] = i + (0.5 if side == "q" else 0.0)
+        T_w_c[0, 3] = 0.0 if self.stopped and side == "r" else i + (0.5 if side == "q" else 0.0)
         return {"rgb": s["F_r" if side == "r" else "F_q"][i], "depth": s["D_r"][i], "K": s["K"][i],
                 "labels": self.labels, "T_w_c": T_w_c}
 
@@ -68,6 +70,8 @@ class FakeData:
         fake = self
 
         class Pairs:
+            pairs = [("r", i, f"q{i}", 0) for i in range(3)]  # the rows of the index file
+
             def __len__(self):
                 return 3
 
@@ -81,6 +85,8 @@ class FakeData:
         fake = self
 
         class Triplets:
+            triplets = [("r", i, i + 1, f"q{i}", 0) for i in range(2)]
+
             def __len__(self):
                 return 2
 
@@ -92,12 +98,12 @@ class FakeData:
         return Triplets()
 
 
-@pytest.fixture
-def fake_data(tmp_path, monkeypatch):
+@pytest.fixture(params=[False])
+def fake_data(tmp_path, monkeypatch, request):
     import sys
     import types
 
-    fake = FakeData()
+    fake = FakeData(stopped=request.param)
     module = types.ModuleType("tcref.data")
     module.PairDataset, module.TripletDataset = fake.PairDataset, fake.TripletDataset
     monkeypatch.setitem(sys.modules, "tcref.data", module)
@@ -142,6 +148,14 @@ def test_benchmark_on_exact_pairs(fake_data):
     assert results["confidence"]["intensity"]["cost"]["coverage"][-1] == [1.0, 1.0]
     assert set(results["confidence"]["sift_pnp"]) == {"inliers"} and results["confidence"]["identity"] == {}
     assert len(results["per_pair"]["scores"]["handcrafted"]["levels"]) == 3
+
+
+@pytest.mark.parametrize("fake_data", [True], indirect=True)
+def test_frames_at_one_pose_stay_distinct(fake_data):
+    """Two reference frames at one pose are two frames: each triplet registers its r1, not r0's pose again."""
+    results = evaluate.run_benchmark(fake_data, {}, methods=["intensity"], progress=False)
+    assert max(results["per_triplet"]["relative_pose_error_m"]["intensity"]) < 0.1  # exact pairs (up to the standardization)
+    assert evaluate.frame_keys(("r", 3, 4, "q", 7)) == [("r", 3), ("r", 4), ("q", 7)]
 
 
 def test_fallback_answers_the_identity_below_the_threshold(fake_data, capsys):
