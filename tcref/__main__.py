@@ -13,7 +13,7 @@ import sys
 COMMANDS = {  # command -> (module, one-line help)
     "demo": ("tcref.demo", "relocalize the bundled test pairs with every method; print the table"),
     "train": ("tcref.train", "train the feature + saliency network (the paper's schedule)"),
-    "evaluate": ("tcref.evaluate", "the relocalization benchmark: results.json and plots"),
+    "evaluate": ("tcref.evaluate_cli", "the relocalization benchmark: results.json and plots"),
     "bench": ("tcref.bench", "speed: ms per registration, triplets/s of training (JSON)"),
     "make-data": ("tcref.synth.cli", "render the bundled dataset data_small/ from a seed"),
 }

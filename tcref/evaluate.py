@@ -5,7 +5,8 @@ are defined in :mod:`tcref.metrics`; this module runs the methods of
 :mod:`tcref.baselines` and the trained networks on the pairs and triplets of a dataset
 and collects them.
 
-``results.json`` (``python -m tcref evaluate``; ``n`` pairs per row; ``data`` is the dataset folder's name):
+``results.json`` (``python -m tcref evaluate``, :mod:`tcref.evaluate_cli`; ``n`` pairs per row; ``data`` is the
+dataset folder's name):
 
 - ``methods``, ``night`` (pairs with a night frame), ``by_condition`` ({"sunny/night": ...}):
   per method ``success@0.1``, ``success@0.25``, ``success@0.5``, ``median_t_m``,
@@ -31,8 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from tcref import baselines, confidence, floats, report
-from tcref.files import check_output
+from tcref import baselines, confidence
 from tcref.metrics import (CLASSES, condition_order, condition_pair, median_matrix, pose_errors,
                            relative_pose_error, relative_saliency, summarize, summarize_saliency)
 from tcref.net import FeatureSaliencyNet
@@ -341,90 +341,3 @@ def _ceiling_and_confidence(errors, ceiling, per_pair):
     per_pair["ceiling_t_m"] = {m: {key: [round(x, 5) for x in t_m] for key, t_m in schedules.items()}
                                for m, schedules in ceiling.items()}
     return {"ceiling": rates["all"], "ceiling_night": rates["night"], "confidence": confident}
-
-
-DEFAULT_CHECKPOINTS = ("data_small/models/warmstart.pt", "data_small/models/ours.pt", "data_small/models/ours_vo.pt")
-
-
-def configure_parser(parser):
-    parser.add_argument("--data", default="data_small", help="dataset folder (default: %(default)s); "
-                        "also a town made with python -m tcref make-data --seed N --out DIR")
-    parser.add_argument("--checkpoint", nargs="*", default=list(DEFAULT_CHECKPOINTS), metavar="PATH",
-                        help="trained networks (default: " + " ".join(DEFAULT_CHECKPOINTS) + "); give the "
-                             "flag alone for the classical methods only")
-    parser.add_argument("--out", help="folder for results.json and the plots (default: DATA/results)")
-    parser.add_argument("--methods", help="comma-separated subset of " + ",".join(baselines.NAMES))
-    parser.add_argument("--max-pairs", type=int, help="evaluate this many test pairs, evenly spread (default: all)")
-    parser.add_argument("--max-triplets", type=int, help="test triplets for the relative pose error (default: all)")
-    parser.add_argument("--batch-size", type=int, default=16, help="pairs per batch (default: %(default)s)")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: %(default)s; the "
-                        "tensors are small, and more threads ran slower on a busy 2-core machine)")
-    parser.add_argument("--iterations", default=",".join(map(str, baselines.ITERATIONS)),
-                        help="Gauss-Newton iterations per level of the direct methods, coarsest first (default: "
-                             "%(default)s, the paper's)")
-    parser.add_argument("--guard", action="store_true",
-                        help="run the direct methods' pyramid with its guard (a level's result kept only where it "
-                             "does not raise the next finer level's cost per valid pixel; tcref.align)")
-    parser.add_argument("--multistart", action="store_true",
-                        help="start the direct methods from the 9 poses of tcref.starts.START_GRID (the identity "
-                             "and offsets across and along the road) and keep the end of lowest cost per valid "
-                             "pixel; with --guard, as measured")
-    parser.add_argument("--fallback", nargs="+", default=[], metavar="METHOD:SCORE:THRESHOLD",
-                        help="also report METHOD answering the identity where its confidence SCORE (cost, valid, "
-                             "levels; inliers for PnP) is below THRESHOLD, e.g. ours:cost:-0.05")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def parse_iterations(text):
-    """``"0,12,8,4"`` -> ``(0, 12, 8, 4)`` (``--iterations``: counts per level, coarsest first)."""
-    try:
-        iterations = tuple(int(x) for x in text.split(","))
-    except ValueError:
-        iterations = ()
-    if len(iterations) != len(baselines.ITERATIONS) or min(iterations) < 0 or not any(iterations):
-        raise ValueError(f"--iterations: expected {len(baselines.ITERATIONS)} counts >= 0, coarsest level first, "
-                         f"not all 0, e.g. 16,12,8,4; got {text!r}")
-    return iterations
-
-
-def parse_fallback(texts):
-    """``["ours:cost:-0.05"]`` -> ``{"ours": ("cost", -0.05)}`` (``--fallback``)."""
-    fallback = {}
-    for text in texts:
-        try:
-            method, score, threshold = text.split(":")
-            fallback[method] = (score, float(threshold))
-        except ValueError:
-            raise ValueError(f"--fallback: expected METHOD:SCORE:THRESHOLD, e.g. ours:cost:-0.05, got {text!r}") from None
-    return fallback
-
-
-def main(args):
-    report.use_file_backend()
-    if args.threads < 1:
-        raise ValueError(f"--threads: expected >= 1, got {args.threads}")
-    torch.set_num_threads(args.threads)
-    for name in ("max_pairs", "max_triplets"):
-        if getattr(args, name) is not None and getattr(args, name) < 0:
-            raise ValueError(f"--{name.replace('_', '-')}: expected a count >= 0, got {getattr(args, name)}")
-    if args.batch_size < 1:
-        raise ValueError(f"--batch-size: expected >= 1, got {args.batch_size}")
-    if Path(args.data).is_file():
-        raise ValueError(f"--data {args.data}: is a file; expected a dataset folder (manifest.json inside)")
-    check_output(args.out or Path(args.data) / "results", "--out", folder=True)
-    if not (Path(args.data) / "manifest.json").is_file():
-        raise FileNotFoundError(f"{Path(args.data) / 'manifest.json'}: no dataset there; make one with "
-                                f"python -m tcref make-data --out {args.data}")
-    networks = load_networks(args.checkpoint)
-    methods = args.methods.split(",") if args.methods else None
-    print(floats.describe())
-    results = run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets,
-                            args.batch_size, progress=not args.quiet, fallback=parse_fallback(args.fallback),
-                            iterations=parse_iterations(args.iterations), guard=args.guard,
-                            multistart=args.multistart)
-    print(report.format_table(results))
-    if results["ceiling"]:
-        print(report.format_ceiling(results))
-    paths = report.write_outputs(results, args.out or Path(args.data) / "results")
-    print("wrote " + ", ".join(str(p) for p in paths))
-    return 0

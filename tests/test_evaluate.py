@@ -1,7 +1,9 @@
 """tcref.evaluate: the benchmark on exact pairs, its outputs, and the command line's errors."""
 
 import json
+import os
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -33,9 +35,22 @@ def test_cli_missing_and_wrong_checkpoints(tmp_path, capsys):
     assert "not a tcref network checkpoint" in capsys.readouterr().err
 
 
-def test_cli_rejects_negative_counts(tmp_path, capsys):
-    assert cli.main(["evaluate", "--data", str(tmp_path), "--max-pairs", "-1"]) == 2
-    assert "--max-pairs" in capsys.readouterr().err
+@pytest.mark.parametrize("option, count, least", [("--max-pairs", "0", 1), ("--max-pairs", "-1", 1),
+                                                  ("--max-triplets", "-1", 0), ("--batch-size", "0", 1)])
+def test_cli_rejects_counts_up_front(fake_data, capsys, option, count, least):
+    assert cli.main(["evaluate", "--data", str(fake_data), "--checkpoint", option, count]) == 2
+    out, error = capsys.readouterr()
+    assert error.splitlines() == [f"python -m tcref evaluate: error: {option}: expected a count >= {least}, got {count}"]
+    assert out == ""  # before any work
+
+
+def test_cli_checks_out_before_any_work(fake_data, capsys):
+    unwritable = Path("/proc/1")  # an existing folder no one may create files in, root included
+    if not (unwritable.is_dir() and not os.access(unwritable, os.W_OK)):
+        pytest.skip("no unwritable folder here")
+    assert cli.main(["evaluate", "--data", str(fake_data), "--checkpoint", "--out", str(unwritable)]) == 2
+    out, error = capsys.readouterr()
+    assert len(error.splitlines()) == 1 and "--out" in error and "not writable" in error and out == ""
 
 
 class FakeData:

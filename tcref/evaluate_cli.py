@@ -1,0 +1,98 @@
+"""The command line of the benchmark, ``python -m tcref evaluate``: its options, checked before any work,
+then :func:`tcref.evaluate.run_benchmark`, the table printed and ``results.json`` and the plots written
+(:func:`tcref.report.write_outputs`)."""
+
+from pathlib import Path
+
+import torch
+
+from tcref import baselines, evaluate, floats, report
+from tcref.files import check_output
+
+DEFAULT_CHECKPOINTS = ("data_small/models/warmstart.pt", "data_small/models/ours.pt", "data_small/models/ours_vo.pt")
+
+
+def configure_parser(parser):
+    parser.add_argument("--data", default="data_small", help="dataset folder (default: %(default)s); "
+                        "also a town made with python -m tcref make-data --seed N --out DIR")
+    parser.add_argument("--checkpoint", nargs="*", default=list(DEFAULT_CHECKPOINTS), metavar="PATH",
+                        help="trained networks (default: " + " ".join(DEFAULT_CHECKPOINTS) + "); give the "
+                             "flag alone for the classical methods only")
+    parser.add_argument("--out", help="folder for results.json and the plots (default: DATA/results)")
+    parser.add_argument("--methods", help="comma-separated subset of " + ",".join(baselines.NAMES))
+    parser.add_argument("--max-pairs", type=int, help="evaluate this many test pairs, evenly spread (default: all)")
+    parser.add_argument("--max-triplets", type=int,
+                        help="test triplets for the relative pose error (default: all; 0: none)")
+    parser.add_argument("--batch-size", type=int, default=16, help="pairs per batch (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: %(default)s; the "
+                        "tensors are small, and more threads ran slower on a busy 2-core machine)")
+    parser.add_argument("--iterations", default=",".join(map(str, baselines.ITERATIONS)),
+                        help="Gauss-Newton iterations per level of the direct methods, coarsest first (default: "
+                             "%(default)s, the paper's)")
+    parser.add_argument("--guard", action="store_true",
+                        help="run the direct methods' pyramid with its guard (a level's result kept only where it "
+                             "does not raise the next finer level's cost per valid pixel; tcref.align)")
+    parser.add_argument("--multistart", action="store_true",
+                        help="start the direct methods from the 9 poses of tcref.starts.START_GRID (the identity "
+                             "and offsets across and along the road) and keep the end of lowest cost per valid "
+                             "pixel; with --guard, as measured")
+    parser.add_argument("--fallback", nargs="+", default=[], metavar="METHOD:SCORE:THRESHOLD",
+                        help="also report METHOD answering the identity where its confidence SCORE (cost, valid, "
+                             "levels; inliers for PnP) is below THRESHOLD, e.g. ours:cost:-0.05")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def parse_iterations(text):
+    """``"0,12,8,4"`` -> ``(0, 12, 8, 4)`` (``--iterations``: counts per level, coarsest first)."""
+    try:
+        iterations = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        iterations = ()
+    if len(iterations) != len(baselines.ITERATIONS) or min(iterations) < 0 or not any(iterations):
+        raise ValueError(f"--iterations: expected {len(baselines.ITERATIONS)} counts >= 0, coarsest level first, "
+                         f"not all 0, e.g. 16,12,8,4; got {text!r}")
+    return iterations
+
+
+def parse_fallback(texts):
+    """``["ours:cost:-0.05"]`` -> ``{"ours": ("cost", -0.05)}`` (``--fallback``)."""
+    fallback = {}
+    for text in texts:
+        try:
+            method, score, threshold = text.split(":")
+            fallback[method] = (score, float(threshold))
+        except ValueError:
+            raise ValueError(f"--fallback: expected METHOD:SCORE:THRESHOLD, e.g. ours:cost:-0.05, got {text!r}") from None
+    return fallback
+
+
+def main(args):
+    report.use_file_backend()
+    if args.threads < 1:
+        raise ValueError(f"--threads: expected >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+    for option, count, least in (("--max-pairs", args.max_pairs, 1), ("--max-triplets", args.max_triplets, 0),
+                                 ("--batch-size", args.batch_size, 1)):
+        if count is not None and count < least:
+            raise ValueError(f"{option}: expected a count >= {least}, got {count}")
+    if Path(args.data).is_file():
+        raise ValueError(f"--data {args.data}: is a file; expected a dataset folder (manifest.json inside)")
+    out = Path(args.out or Path(args.data) / "results")
+    check_output(out, "--out", folder=True)
+    check_output(out / "results.json", "--out")  # and, when the folder exists, that it takes files
+    iterations, fallback = parse_iterations(args.iterations), parse_fallback(args.fallback)
+    if not (Path(args.data) / "manifest.json").is_file():
+        raise FileNotFoundError(f"{Path(args.data) / 'manifest.json'}: no dataset there; make one with "
+                                f"python -m tcref make-data --out {args.data}")
+    networks = evaluate.load_networks(args.checkpoint)
+    methods = args.methods.split(",") if args.methods else None
+    print(floats.describe())
+    results = evaluate.run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets, args.batch_size,
+                                     progress=not args.quiet, fallback=fallback, iterations=iterations,
+                                     guard=args.guard, multistart=args.multistart)
+    print(report.format_table(results))
+    if results["ceiling"]:
+        print(report.format_ceiling(results))
+    paths = report.write_outputs(results, out)
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
