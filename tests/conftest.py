@@ -1,10 +1,13 @@
 """Unit tests run on small tensors, where one thread per pytest worker is fastest (with
 `pytest -n 2` on two cores, two threads each would contend; measured 5-10x slower).
 
-Under pytest-xdist, the controller compiles the solver's numba loops once, before the workers
-start (:func:`pytest_configure`): workers that compiled them at the same time would write the
-same cache files (``tcref/compiled/__pycache__``) concurrently. With a warm cache this loads in
-about a second; without xdist nothing is done here (a single process cannot race).
+Before the tests, the controller compiles the solver's numba loops (:func:`pytest_configure`, where
+pytest does not capture output, so that the line ``tcref.compiled.jit`` prints on compiling shows):
+under pytest-xdist always, since workers that compiled them at the same time would write the same
+cache files (``tcref/compiled/__pycache__``) concurrently, and with a warm cache this loads in about a
+second; in a single process only when the cache holds no code yet (a fresh clone, an edited loop), so
+that the first test that needs them does not sit silent. Where numba's cache is off
+(``tcref.compiled.jit.CACHE_OFF``) every process compiles its own, and nothing is done here.
 """
 
 import torch
@@ -13,8 +16,12 @@ torch.set_num_threads(1)
 
 
 def pytest_configure(config):
-    if hasattr(config, "workerinput") or not config.getoption("numprocesses", None):
-        return  # an xdist worker, or no workers at all
+    if hasattr(config, "workerinput"):
+        return  # an xdist worker: the controller has compiled the loops
+    from tcref.compiled import jit
+
+    if jit.CACHE_OFF is not None or not (config.getoption("numprocesses", None) or jit.cache_is_empty()):
+        return
     from tcref import align
     from tcref.bench import analytic_scene
 

@@ -1,4 +1,4 @@
-"""tcref.compiled, on its own: the 6×6 update and its analytic Jacobian, the per-pixel constants, the cache.
+"""tcref.compiled, on its own: the 6×6 update and its analytic Jacobian, the per-pixel constants.
 
 The update (``tcref.compiled.update``) against ``tcref.solver`` and ``tcref.se3`` in torch, its
 Jacobian ``(16, 58)`` against ``torch.func.jacrev`` of the same, float64, for small and large
@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from tcref import align, camera, se3, solver, unrolled, warp
-from tcref.compiled import jit, level, pixels, update
+from tcref.compiled import level, pixels, update
 
 SMALL_ANGLE = unrolled.loop_settings(align.GAMMA, 1, 1).small_angle
 
@@ -97,10 +97,3 @@ def test_constants_are_the_blocks_of_the_reference_jacobian():
         assert torch.allclose(torch.from_numpy(c.points), p[b].T * (D_r[b].reshape(1, -1) > 0), atol=1e-12, rtol=0)
         assert torch.allclose(torch.from_numpy(M), metric[b], atol=1e-12, rtol=0)
 
-
-def test_the_cache_of_every_compiled_function_is_stamped_with_all_of_their_sources():
-    """numba's per-file stamp would keep a cached level running an edited update; ``tcref.compiled.jit``
-    stamps each with the hash of the whole package."""
-    for function in (level.level_forward, level.level_backward, update.update, pixels.warp):
-        locator = function._cache._impl.locator
-        assert isinstance(locator, jit.PackageLocator) and locator.get_source_stamp() == jit.source_stamp()

@@ -1,39 +1,38 @@
-r"""numba's ``njit`` for the compiled backend, with an on-disk cache that knows all of its sources.
+r"""numba's ``njit`` for the compiled backend, with an on-disk cache that cannot serve an edited callee stale.
 
-numba's cache (``cache=True``) keys a compiled function by the source file that defines it,
-but the machine code of a function also holds the functions it calls, compiled in: edit
-``update.py`` and a cache keyed by ``level.py`` alone would keep running the old update.
-:class:`PackageLocator` keys every function of this package by the hash of *all* its ``.py``
-files, so that an edit anywhere here recompiles everything that may contain it. (The
-constants the loops use are not in these files: they arrive as arguments, ``level.Settings``.)
-The cache lives in ``tcref/compiled/__pycache__`` (``NUMBA_CACHE_DIR`` is not used for these
-files); where that folder is not writable (an installed, unchanging copy), numba's own locators
-take over. Registered by extending numba's list of locators (numba 0.68, pinned).
+numba's cache (``cache=True``) keys a compiled function by the stamp of the one file that defines
+it, but the machine code of a function also holds the functions it calls, compiled in: edit
+``pixels.py`` and numba would keep serving ``pixels_backward.py``'s cached loops with the old
+``huber_weight`` inside. So, once per process, before any compiled function can be loaded (this
+module is imported by every module of the package before it defines one), the SHA-256 of all of the
+package's ``.py`` files is compared with the stamp ``__pycache__/sources.sha256``; where they differ,
+numba's cache files of the package (``__pycache__/*.nbi``, ``*.nbc``) are removed, then the new stamp
+is written, and everything recompiles from the sources as they are. (The constants the loops use are
+not in these files: they arrive as arguments, ``level.Settings``.)
+
+This relies only on numba's documented behaviour: with ``NUMBA_CACHE_DIR`` unset, a function's cache
+lives in the ``__pycache__`` folder beside its file when that folder can be written. Elsewhere (numba's
+per-user or ``NUMBA_CACHE_DIR`` folders) this package could not clear its files surely, so where
+``NUMBA_CACHE_DIR`` is set or ``__pycache__`` cannot be written (a read-only install), the loops compile
+in every process and nothing is cached (``CACHE_OFF`` says why). A process that was already running
+when a file changed still runs (and may cache) the code it imported.
+
+The first compilation of a process prints one line to stderr (:data:`ANNOUNCEMENT`), through numba's
+event API (``numba:compile`` starts only where no cached code was found).
 """
 
 import hashlib
+import sys
 from pathlib import Path
 
+import numba
 from numba import njit
-from numba.core.caching import CacheImpl, InTreeCacheLocator
+from numba.core import event
 
 PACKAGE = Path(__file__).resolve().parent
 # The floating-point liberties of the pixel loops: sums may be reordered (so that the channel loops
 # vectorise), multiplications fused; NaN and infinity keep their meaning (no "nnan", "ninf").
 FAST = {"contract", "reassoc", "nsz", "arcp"}
-
-
-class PackageLocator(InTreeCacheLocator):
-    """numba's in-tree cache locator for the files of this package, stamped with all of their sources."""
-
-    @classmethod
-    def from_function(cls, py_func, py_file):
-        if Path(py_file).resolve().parent != PACKAGE:
-            return None
-        return super().from_function(py_func, py_file)
-
-    def get_source_stamp(self):
-        return source_stamp()
 
 
 def source_stamp():
@@ -44,11 +43,59 @@ def source_stamp():
     return digest.hexdigest()
 
 
-if PackageLocator not in CacheImpl._locator_classes:
-    CacheImpl._locator_classes.insert(0, PackageLocator)  # numba 0.68: the locators tried in order
+def prepare_cache():
+    """Make numba's cache in the package's ``__pycache__`` hold only code of the current sources: where the
+    stamp there is not :func:`source_stamp`, remove numba's files, then write the stamp.
+
+    Returns:
+        ``None`` when the cache may be used, else why not (``NUMBA_CACHE_DIR`` set, the folder not writable).
+    """
+    if numba.config.CACHE_DIR:
+        return "NUMBA_CACHE_DIR is set"
+    folder = PACKAGE / "__pycache__"
+    stamp, stamp_file = source_stamp(), folder / "sources.sha256"
+    try:
+        folder.mkdir(exist_ok=True)
+        if stamp_file.is_file() and stamp_file.read_text() == stamp:
+            return None
+        for path in [*folder.glob("*.nbi"), *folder.glob("*.nbc")]:
+            path.unlink(missing_ok=True)
+        stamp_file.write_text(stamp)  # last: a stamp cut short by a crash differs, and clears again
+    except OSError as error:
+        return f"{folder} cannot be written ({type(error).__name__})"
+    return None
+
+
+CACHE_OFF = prepare_cache()
+
+
+def cache_is_empty():
+    """Whether the cache is on and holds no compiled function yet (a fresh copy, or just after an edit)."""
+    return CACHE_OFF is None and not any((PACKAGE / "__pycache__").glob("*.nbi"))
+ANNOUNCEMENT = "tcref: compiling the solver's loops (numba, " + (
+    "about a minute, once)" if CACHE_OFF is None else f"about a minute; not cached: {CACHE_OFF})")
+
+
+class Announcer(event.Listener):
+    """Prints :data:`ANNOUNCEMENT` to stderr when the first function of this package starts compiling."""
+
+    announced = False
+
+    def on_start(self, event):
+        if not self.announced and event.data["dispatcher"].py_func.__module__.startswith(__package__ + "."):
+            self.announced = True
+            print(ANNOUNCEMENT, file=sys.stderr, flush=True)
+
+    def on_end(self, event):
+        pass
+
+
+event.register("numba:compile", Announcer())
 
 
 def jit(function=None, fast=False):
-    """``njit(cache=True, error_model="numpy")``, with ``fastmath=FAST`` if ``fast`` (for the pixel loops)."""
-    options = dict(cache=True, error_model="numpy", fastmath=FAST) if fast else dict(cache=True, error_model="numpy")
+    """``njit(cache=CACHE_OFF is None, error_model="numpy")``, with ``fastmath=FAST`` if ``fast`` (the pixel loops)."""
+    options = dict(cache=CACHE_OFF is None, error_model="numpy")
+    if fast:
+        options["fastmath"] = FAST
     return njit(**options) if function is None else njit(**options)(function)
