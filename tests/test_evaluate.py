@@ -40,7 +40,8 @@ def test_cli_missing_and_wrong_checkpoints(tmp_path, capsys):
 def test_cli_rejects_counts_up_front(fake_data, capsys, option, count, least):
     assert cli.main(["evaluate", "--data", str(fake_data), "--checkpoint", option, count]) == 2
     out, error = capsys.readouterr()
-    assert error.splitlines() == [f"python -m tcref evaluate: error: {option}: expected a count >= {least}, got {count}"]
+    expected = f"python -m tcref evaluate: error: {option}: expected a count >= {least}, got {count}"
+    assert error.splitlines() == [expected]
     assert out == ""  # before any work
 
 
@@ -169,7 +170,8 @@ def test_benchmark_on_exact_pairs(fake_data):
 def test_frames_at_one_pose_stay_distinct(fake_data):
     """Two reference frames at one pose are two frames: each triplet registers its r1, not r0's pose again."""
     results = evaluate.run_benchmark(fake_data, {}, methods=["intensity"], progress=False)
-    assert max(results["per_triplet"]["relative_pose_error_m"]["intensity"]) < 0.1  # exact pairs (up to the standardization)
+    loop_errors = results["per_triplet"]["relative_pose_error_m"]["intensity"]
+    assert max(loop_errors) < 0.1  # exact pairs, up to the standardization (r0's pose again for r1: 0.33, 0.51 m)
     assert evaluate.frame_keys(("r", 3, 4, "q", 7)) == [("r", 3), ("r", 4), ("q", 7)]
 
 

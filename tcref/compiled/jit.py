@@ -72,6 +72,8 @@ CACHE_OFF = prepare_cache()
 def cache_is_empty():
     """Whether the cache is on and holds no compiled function yet (a fresh copy, or just after an edit)."""
     return CACHE_OFF is None and not any((PACKAGE / "__pycache__").glob("*.nbi"))
+
+
 ANNOUNCEMENT = "tcref: compiling the solver's loops (numba, " + (
     "about a minute, once)" if CACHE_OFF is None else f"about a minute; not cached: {CACHE_OFF})")
 
@@ -81,12 +83,13 @@ class Announcer(event.Listener):
 
     announced = False
 
-    def on_start(self, event):
-        if not self.announced and event.data["dispatcher"].py_func.__module__.startswith(__package__ + "."):
+    def on_start(self, notice):
+        function = getattr(notice.data["dispatcher"], "py_func", None)  # a dispatcher of another kind may have none
+        if not self.announced and getattr(function, "__module__", "").startswith(__package__ + "."):
             self.announced = True
             print(ANNOUNCEMENT, file=sys.stderr, flush=True)
 
-    def on_end(self, event):
+    def on_end(self, notice):
         pass
 
 
