@@ -162,7 +162,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
             its starting pose (the identity) on the pairs whose ``tcref.confidence`` score is below the
             threshold (pairs only: not in the relative pose error).
         iterations: Gauss-Newton iterations per level of the direct methods, coarsest first.
-        guard: run the direct methods' pyramid with its guard (``tcref.align``; from the identity and in the
+        guard: run the direct methods' pyramid with its guard (``tcref.guard``; from the identity and in the
             ceiling), a deviation from the paper.
         multistart: start the direct methods from the poses of ``tcref.starts.START_GRID`` and keep each
             pair's end of lowest cost per valid pixel (``tcref.starts.align_from_starts``), a deviation from
@@ -189,7 +189,8 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     if not pair_ids:
         raise ValueError(f"{root}: no test pairs to evaluate ({len(pairs)} in the dataset, --max-pairs "
                          f"{max_pairs}); python -m tcref make-data --size bundled makes 240")
-    bar = tqdm(total=len(pair_ids) + len(triplet_ids), unit="pair", disable=not progress, desc="relocalizing")
+    bar = tqdm(total=len(pair_ids) + len(triplet_ids), unit=" frame sets", disable=not progress,
+               desc=f"relocalizing {len(pair_ids)} pairs, then {len(triplet_ids)} triplets")
 
     fallback = fallback or {}
     starts = START_GRID if multistart else None

@@ -1,14 +1,13 @@
 """The command line of the benchmark, ``python -m tcref evaluate``: its options, checked before any work,
 then :func:`tcref.evaluate.run_benchmark`, the table printed and ``results.json`` and the plots written
-(:func:`tcref.report.write_outputs`)."""
+(:func:`tcref.report.write_outputs`). It imports torch only in :func:`main`, so that ``--help`` answers at once."""
 
 from pathlib import Path
 
-import torch
-
-from tcref import baselines, evaluate, floats, report
 from tcref.files import check_output
 
+METHODS = ("identity", "orb_pnp", "sift_pnp", "intensity", "handcrafted", "warmstart", "ours_vo", "ours")  # baselines.NAMES
+ITERATIONS = (16, 12, 8, 4)  # tcref.baselines.ITERATIONS, the paper's, coarsest level first
 DEFAULT_CHECKPOINTS = ("data_small/models/warmstart.pt", "data_small/models/ours.pt", "data_small/models/ours_vo.pt")
 
 
@@ -19,19 +18,19 @@ def configure_parser(parser):
                         help="trained networks (default: " + " ".join(DEFAULT_CHECKPOINTS) + "); give the "
                              "flag alone for the classical methods only")
     parser.add_argument("--out", help="folder for results.json and the plots (default: DATA/results)")
-    parser.add_argument("--methods", help="comma-separated subset of " + ",".join(baselines.NAMES))
+    parser.add_argument("--methods", help="comma-separated subset of " + ",".join(METHODS))
     parser.add_argument("--max-pairs", type=int, help="evaluate this many test pairs, evenly spread (default: all)")
     parser.add_argument("--max-triplets", type=int,
                         help="test triplets for the relative pose error (default: all; 0: none)")
     parser.add_argument("--batch-size", type=int, default=16, help="pairs per batch (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: %(default)s; the "
                         "tensors are small, and more threads ran slower on a busy 2-core machine)")
-    parser.add_argument("--iterations", default=",".join(map(str, baselines.ITERATIONS)),
+    parser.add_argument("--iterations", default=",".join(map(str, ITERATIONS)),
                         help="Gauss-Newton iterations per level of the direct methods, coarsest first (default: "
                              "%(default)s, the paper's)")
     parser.add_argument("--guard", action="store_true",
                         help="run the direct methods' pyramid with its guard (a level's result kept only where it "
-                             "does not raise the next finer level's cost per valid pixel; tcref.align)")
+                             "does not raise the next finer level's cost per valid pixel; tcref.guard)")
     parser.add_argument("--multistart", action="store_true",
                         help="start the direct methods from the 9 poses of tcref.starts.START_GRID (the identity "
                              "and offsets across and along the road) and keep the end of lowest cost per valid "
@@ -48,8 +47,8 @@ def parse_iterations(text):
         iterations = tuple(int(x) for x in text.split(","))
     except ValueError:
         iterations = ()
-    if len(iterations) != len(baselines.ITERATIONS) or min(iterations) < 0 or not any(iterations):
-        raise ValueError(f"--iterations: expected {len(baselines.ITERATIONS)} counts >= 0, coarsest level first, "
+    if len(iterations) != len(ITERATIONS) or min(iterations) < 0 or not any(iterations):
+        raise ValueError(f"--iterations: expected {len(ITERATIONS)} counts >= 0, coarsest level first, "
                          f"not all 0, e.g. 16,12,8,4; got {text!r}")
     return iterations
 
@@ -67,6 +66,10 @@ def parse_fallback(texts):
 
 
 def main(args):
+    import torch
+
+    from tcref import evaluate, floats, report
+
     report.use_file_backend()
     if args.threads < 1:
         raise ValueError(f"--threads: expected >= 1, got {args.threads}")

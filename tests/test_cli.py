@@ -117,7 +117,7 @@ def test_bench_finds_the_bundled_data_from_any_folder_and_checks_its_inputs_firs
 def test_help_states_defaults_and_imports_no_torch():
     """``<command> --help`` answers without importing torch (which takes seconds), and bench's help
     gives its defaults and how long it runs."""
-    for command in ("train", "bench", "demo", "make-data"):
+    for command in ("train", "evaluate", "bench", "demo", "make-data"):
         probe = (f"import sys\nfrom tcref import __main__\ntry:\n    __main__.main([{command!r}, '--help'])\n"
                  f"except SystemExit:\n    pass\nprint('torch' in sys.modules, file=sys.stderr)")
         result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
@@ -125,3 +125,9 @@ def test_help_states_defaults_and_imports_no_torch():
         if command == "bench":
             text = " ".join(result.stdout.split())
             assert "(default: bench.json)" in text and "(default: 15)" in text and "minutes" in text
+
+
+def test_the_evaluate_command_line_names_the_benchmark_s_methods_and_schedule():
+    from tcref import baselines, evaluate_cli
+
+    assert evaluate_cli.METHODS == tuple(baselines.NAMES) and evaluate_cli.ITERATIONS == baselines.ITERATIONS

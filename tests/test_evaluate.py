@@ -175,6 +175,13 @@ def test_frames_at_one_pose_stay_distinct(fake_data):
     assert evaluate.frame_keys(("r", 3, 4, "q", 7)) == [("r", 3), ("r", 4), ("q", 7)]
 
 
+def test_the_progress_bar_counts_pairs_and_triplets_apart(fake_data, capsys):
+    results = evaluate.run_benchmark(fake_data, {}, methods=["identity"], max_pairs=2, max_triplets=1)
+    bar = capsys.readouterr().err.strip().split("\r")[-1]
+    assert bar.startswith("relocalizing 2 pairs, then 1 triplets") and "3/3" in bar, bar
+    assert len(results["per_pair"]["t_m"]["identity"]) == 2
+
+
 def test_fallback_answers_the_identity_below_the_threshold(fake_data, capsys):
     everything = {"intensity": ("cost", float("inf"))}  # no pair is confident enough: all answer the identity
     results = evaluate.run_benchmark(fake_data, {}, methods=["identity", "intensity"], max_triplets=0,
