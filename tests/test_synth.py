@@ -4,6 +4,7 @@ The dataset tests read the bundled ``data_small/`` (made by ``python -m tcref ma
 """
 
 import filecmp
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -193,3 +194,13 @@ def test_make_data_scale_2_renders_the_same_town_at_twice_the_resolution(tmp_pat
     assert both.float().mean() > 0.5 and relative.median() < 0.03  # here 0.86 and 1.5%
     with pytest.raises(ValueError, match="scale"):
         writer.plan(3, "tiny", scale=0)
+
+
+def test_a_night_frame_of_the_validation_town_renders_without_nan():
+    """Frame 11 of the validation town's (``--seed 3``) night test traversal sees asphalt whose grain
+    fell below -1: a negative albedo, NaN after the tone curve, and a NaN cast to uint8 by the sensor."""
+    traversal = next(t for t in writer.plan(3, "bundled") if t.name == "test_09_night")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        frame = writer.render_frame(traversal, 11)
+    assert frame["rgb"].dtype == np.uint8 and frame["rgb"].max() > 0

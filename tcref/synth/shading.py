@@ -59,6 +59,7 @@ def ground(shape, p, normal, view, footprint, scene):
     kerb = (distance > ROAD_HALF) & (distance < ROAD_HALF + 0.3)
     grey = np.where(on_road, np.where(label == LABELS["road_marking"], paint, asphalt),
                     np.where(kerb, 0.4 * (1 + 0.3 * grain), slabs))
+    grey = np.maximum(grey, 0.0)  # the grain's tail (below -1) would make a negative albedo, then NaN after tone mapping
     albedo = grey[:, None] * np.array([1.0, 0.98, 0.95])
     reflection = np.zeros_like(albedo)
     if cond.wet:  # darker, and the road mirrors the sky by Fresnel's law (Schlick), puddles most
