@@ -80,11 +80,11 @@ is imported at its first use, never by ``import tcref.align``. Second derivative
 differentiable, and says so. Both backends solve the 6×6 system and update the pose in
 float64 and round each pose to the features' dtype.
 
-**Inputs from outside tcref** (:func:`check_inputs`, for both backends). The query may have
-another size than the reference (validity is "inside the *query*"). Depth that is not finite
-(NaN, inf: holes of a stereo or a depth sensor) counts as invalid, like 0. Features, saliency
-and ``T_init`` must be finite, and ``K`` a pinhole matrix without skew
-(``tcref.camera.check_intrinsics``): anything else is a ``ValueError`` naming the argument.
+**Inputs from outside tcref** (:func:`check_inputs`, both backends). The query may have another
+size than the reference (valid means inside the *query*). Depth that is not finite (NaN, inf: holes
+of a stereo or a depth sensor) is invalid, like 0. A pair whose features, saliency or ``T_init`` are
+not all finite has every iterate NaN, its flag; the batch's other pairs are unaffected. ``K`` must
+be a pinhole matrix (``tcref.camera.check_intrinsics``), else a ``ValueError`` names it.
 
 **Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting from the
 last estimate of the coarser one (:func:`align_pyramid`). The guard (``tcref.guard``) and several
@@ -230,12 +230,11 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
 
 
 def check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
-    """Validate one level's inputs (``ValueError`` naming the argument); fill in unit saliency and the identity
-    ``T_init``; set depth that is not finite to 0 (:func:`valid_depth`); cast all to ``F_r``'s dtype and device
-    (differentiably). Returns ``F_q, S_r, S_q, D_r, K_r, K_q, T_init``."""
+    """Validate one level's inputs (``ValueError`` naming the argument); fill in unit saliency, the identity ``T_init``
+    and :func:`valid_depth`; cast to ``F_r``'s dtype and device. Returns ``F_q, S_r, S_q, D_r, K_r, K_q, T_init``."""
     check_image(F_r, "F_r")
     check_image(F_q, "F_q", channels=F_r.shape[1])
-    B, _, H, W = F_r.shape
+    B = F_r.shape[0]
     S_r = torch.ones_like(F_r[:, :1]) if S_r is None else S_r
     S_q = torch.ones_like(F_q[:, :1]) if S_q is None else S_q
     for name, x in (("S_r", S_r), ("S_q", S_q), ("D_r", D_r)):
@@ -254,11 +253,6 @@ def check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
     for name, x in (("S_r", S_r), ("D_r", D_r), ("K_r", K_r), ("F_q", F_q), ("S_q", S_q),
                     ("K_q", K_q), ("T_init", T_init)):
         check_batch("F_r", F_r, name, x)
-    for name, x in (("F_r", F_r), ("S_r", S_r), ("F_q", F_q), ("S_q", S_q), ("T_init", T_init)):
-        bad = int((~torch.isfinite(x)).sum())
-        if bad:
-            raise ValueError(f"{name}: {bad} values are NaN or infinite; features, saliency and poses must be "
-                             "finite (mark pixels to ignore with depth 0 instead)")
     cast = dict(dtype=F_r.dtype, device=F_r.device)
     return (F_q.to(**cast), S_r.to(**cast), S_q.to(**cast), valid_depth(D_r).to(**cast), K_r.to(**cast),
             K_q.to(**cast), T_init.to(**cast))
@@ -294,21 +288,27 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
             where they can run, module docstring).
 
     Returns:
-        list of ``iterations`` poses ``T_q_r``, each ``(B, 4, 4)``, the k-th after k steps.
+        list of ``iterations`` poses ``T_q_r``, each ``(B, 4, 4)``, the k-th after k steps; NaN for a pair
+        whose features, saliency or ``T_init`` are not all finite (module docstring).
 
     Raises:
-        ValueError: an argument of the wrong shape, non-finite features, saliency or ``T_init``,
-            or intrinsics with skew (:func:`check_inputs`).
+        ValueError: an argument of the wrong shape, or intrinsics with skew (:func:`check_inputs`).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     F_q, S_r, S_q, D_r, K_r, K_q, T = check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init)
+    finite = torch.stack([torch.isfinite(x).flatten(1).all(1) for x in (F_r, S_r, F_q, S_q, T)]).all(0)  # (B,)
+    if not finite.all():  # run those pairs on zeros, so that every number and gradient stays finite; then flag them
+        F_r, S_r, F_q, S_q = (torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0) for x in (F_r, S_r, F_q, S_q))
+        T = torch.where(finite[:, None, None], T, torch.eye(4, dtype=T.dtype, device=T.device))
     compiled = None if backend == "reference" else _compiled_backend()
     if backend == "compiled" and compiled is None:
         raise ValueError("backend='compiled': the compiled backend (unrolled.py) is not beside align.py")
     if compiled is not None and (backend == "compiled" or compiled.supports(F_r, D_r, K_r, K_q)):
-        return compiled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
-    return reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
+        iterates = compiled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
+    else:
+        iterates = reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
+    return iterates if finite.all() else [torch.where(finite[:, None, None], T, torch.nan) for T in iterates]
 
 
 def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16, 12, 8, 4),

@@ -74,16 +74,26 @@ def test_non_finite_depth_is_invalid_like_zero(backend, dtype):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("name", ["F_r", "S_r", "F_q", "S_q"])
-def test_non_finite_features_or_saliency_are_an_error_that_names_them(backend, name):
-    scene = analytic_scene(batch=2, seed=54)
+@pytest.mark.parametrize("name", ["F_r", "S_r", "F_q", "S_q", "T_init"])
+def test_a_pair_with_non_finite_features_is_flagged_nan_and_the_others_are_unaffected(backend, name):
+    scene = analytic_scene(batch=2, T_q_r=offsets(2, 0.1, 1.0, seed=54), seed=55)
     inputs = {"F_r": scene["F_r"], "S_r": torch.ones_like(scene["D_r"]), "F_q": scene["F_q"],
-              "S_q": torch.ones_like(scene["D_r"])}
-    inputs[name] = inputs[name].clone()
-    inputs[name][1, 0, 0, 0] = torch.nan  # a pixel without depth would be enough to freeze the solve
-    with pytest.raises(ValueError, match=f"^{name}: 1 values are NaN or infinite"):
-        align.align(inputs["F_r"], inputs["S_r"], scene["D_r"], scene["K"], inputs["F_q"], inputs["S_q"],
-                    scene["K"], backend=backend)
+              "S_q": torch.ones_like(scene["D_r"]), "T_init": torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)}
+    inputs = {key: x.clone().requires_grad_(True) for key, x in inputs.items()}
+
+    def register(inputs):
+        return torch.stack(align.align(inputs["F_r"], inputs["S_r"], scene["D_r"], scene["K"], inputs["F_q"],
+                                       inputs["S_q"], scene["K"], T_init=inputs["T_init"], iterations=4,
+                                       backend=backend))
+
+    clean = register(inputs)
+    broken = {key: x.detach().clone().requires_grad_(True) for key, x in inputs.items()}
+    with torch.no_grad():
+        broken[name][1].view(-1)[0] = torch.nan  # one value of the second pair (on old main: a silent freeze)
+    T = register(broken)
+    assert torch.isnan(T[:, 1]).all() and torch.equal(T[:, 0], clean[:, 0])
+    T[:, 0].sum().backward()
+    assert all(torch.isfinite(x.grad).all() for x in broken.values())
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
