@@ -171,9 +171,10 @@ def standardize(image):
 def direct_pose(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, iterations=ITERATIONS, T_init=None, with_scores=True,
                 guard=False, starts=None):
     """``align_pyramid`` of two feature pyramids from ``T_init`` (``None``: the identity), or
-    ``tcref.starts.align_from_starts`` from ``starts`` ``(K, 4, 4)``, with or without the guard (``tcref.guard``), as a method's
+    ``tcref.starts.align_from_starts`` from ``starts`` ``(K, 4, 4)`` or ``(K, B, 4, 4)``, with or without the guard
+    (``tcref.guard``; ``guard`` a bool, or with ``starts`` a tuple of one per start), as a method's
     ``(T_q_r float64, failed, scores)`` (``tcref.confidence.alignment_confidence``; ``{}`` without scores)."""
-    rule = cost_guard if guard else None
+    rule = [cost_guard if g else None for g in guard] if isinstance(guard, tuple) else cost_guard if guard else None
     if starts is None:
         iterates = align.align_pyramid(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, T_init=T_init, iterations=iterations,
                                        guard=rule)
@@ -189,6 +190,16 @@ def direct_pose(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, iterations=ITERATIONS, T_
     return iterates[-1].double(), torch.zeros(len(iterates[-1]), dtype=torch.bool), scores
 
 
+def keypoints_and_direct(T_keypoints, F_r, S_r, depth_r, K_r, F_q, S_q, K_q, iterations=ITERATIONS):
+    """Keypoints and a direct method together (``COMBINED``): the pyramid from the identity and from the keypoint
+    method's answer ``T_keypoints`` ``(B, 4, 4)`` (the identity where it gave up), guarded as ``COMBINED_GUARD``,
+    and per pair the end of lower level-0 cost per valid pixel (``tcref.starts.align_from_starts``); as
+    :func:`direct_pose`."""
+    identity = torch.eye(4, dtype=torch.float64).expand_as(T_keypoints)
+    return direct_pose(F_r, S_r, depth_r, K_r, F_q, S_q, K_q, iterations, starts=torch.stack([identity, T_keypoints]),
+                       guard=COMBINED_GUARD)
+
+
 def intensity_pyramid(rgb, levels=len(ITERATIONS)):
     """The raw-intensity method's features: standardized grayscale, 2×2 means: ``levels`` maps ``(B, 1, H_l, W_l)``."""
     return align.image_pyramid(standardize(grayscale(rgb)), levels)
@@ -200,6 +211,10 @@ def handcrafted_pyramid(rgb, levels=len(ITERATIONS)):
 
 
 DIRECT = ("intensity", "handcrafted", "warmstart", "ours_vo", "ours")  # the methods that run align_pyramid
+COMBINED = {"sift_ours": ("sift_pnp", "ours")}  # keypoints, then a network's pyramid from their answer too
+# The run from the identity plain, the one from the keypoints' answer guarded: chosen on the validation town
+# (data_small/models/validation/keypoints_and_ours.txt).
+COMBINED_GUARD = (False, True)
 
 
 @torch.no_grad()
@@ -253,7 +268,8 @@ def direct_pyramids(name, networks, rgb_r, rgb_q):
 
 
 NAMES = {"identity": "Identity", "orb_pnp": "ORB + PnP", "sift_pnp": "SIFT + PnP",
-         "intensity": "Raw intensity", "handcrafted": "Hand-made", "warmstart": "Warm start", "ours_vo": "Ours (VO)", "ours": "Ours"}  # key -> label
+         "intensity": "Raw intensity", "handcrafted": "Hand-made", "warmstart": "Warm start", "ours_vo": "Ours (VO)", "ours": "Ours",
+         "sift_ours": "SIFT + Ours"}  # key -> label
 
 def label(method):
     """The display name of a method key, e.g. ``"ours"`` -> ``"Ours"``, ``"ours+fallback"`` -> ``"Ours + fallback"``."""
@@ -262,6 +278,6 @@ def label(method):
 
 
 SCORES = {"orb_pnp": confidence.PNP_SCORES, "sift_pnp": confidence.PNP_SCORES,
-          **{m: confidence.DIRECT_SCORES for m in DIRECT}}  # method -> the confidence scores it gives
+          **{m: confidence.DIRECT_SCORES for m in (*DIRECT, *COMBINED)}}  # method -> the confidence scores it gives
 CLASSICAL = {"identity": identity, "orb_pnp": orb_pnp, "sift_pnp": sift_pnp, "intensity": intensity,
              "handcrafted": handcrafted}

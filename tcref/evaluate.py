@@ -96,12 +96,22 @@ def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATI
     ``T_true`` also the ceiling, ``{name: {schedule key: T_q_r}}`` of every direct method started at the truth.
     ``guard``: the direct methods run ``align_pyramid`` with its guard; ``starts`` ``(K, 4, 4)``: from these
     (``tcref.starts.align_from_starts``) instead of the identity (the ceiling starts at the truth alone)."""
-    out, ceiling = {}, {}
+    out, ceiling, pyramids = {}, {}, {}  # pyramids: each direct method's features, once per batch
     for name in methods:
-        if name not in baselines.DIRECT:
+        if name not in baselines.DIRECT and name not in baselines.COMBINED:
             out[name] = baselines.CLASSICAL[name](r["rgb"], r["depth"], r["K"], q["rgb"], q["K"]) + (None, None)
             continue
-        F_r, S_r, F_q, S_q = baselines.direct_pyramids(name, networks, r["rgb"], q["rgb"])
+        direct = baselines.COMBINED[name][1] if name in baselines.COMBINED else name
+        if direct not in pyramids:
+            pyramids[direct] = baselines.direct_pyramids(direct, networks, r["rgb"], q["rgb"])
+        F_r, S_r, F_q, S_q = pyramids[direct]
+        if name in baselines.COMBINED:  # the keypoints' answer as a second start (their own row reused if it ran)
+            keypoints = baselines.COMBINED[name][0]
+            T_keypoints = (out.get(keypoints) or baselines.CLASSICAL[keypoints](r["rgb"], r["depth"], r["K"],
+                                                                                  q["rgb"], q["K"]))[0]
+            out[name] = baselines.keypoints_and_direct(T_keypoints, F_r, S_r, r["depth"].float(), r["K"].float(), F_q,
+                                                       S_q, q["K"].float(), iterations) + (None, None)
+            continue
         inputs = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
         out[name] = baselines.direct_pose(*inputs, iterations=iterations, guard=guard, starts=starts) + (
             (S_r, S_q) if name in networks else (None, None))
@@ -153,7 +163,9 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     Args:
         root: dataset folder (``manifest.json`` inside).
         networks: ``{"ours": net, "ours_vo": net}`` (any subset), see :func:`load_networks`.
-        methods: method names to run, default every classical one and every network.
+        methods: method names to run, default every classical one, every network and every combination of
+            keypoints and a loaded network (``tcref.baselines.COMBINED``: its starts and guards are its own,
+            whatever ``guard`` and ``multistart``).
         max_pairs, max_triplets: evaluate this many, spread evenly over the test set
             (``None``: all; 0 triplets: no relative pose error).
         batch_size: pairs per batch of the direct methods.
@@ -178,10 +190,13 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         raise FileNotFoundError(f"{root / 'manifest.json'}: no dataset there; make one with "
                                 f"python -m tcref make-data --out {root}")
     classical = baselines.CLASSICAL
-    methods = [m for m in baselines.NAMES if m in classical or m in networks] if methods is None else list(methods)
-    unknown = [m for m in methods if m not in classical and m not in networks]
+    combined = {m for m, (_, network) in baselines.COMBINED.items() if network in networks}
+    runs = {m for m in baselines.NAMES if m in classical or m in networks or m in combined}  # the methods that can run
+    methods = [m for m in baselines.NAMES if m in runs] if methods is None else list(methods)
+    unknown = [m for m in methods if m not in runs]
     if unknown:
-        raise ValueError(f"methods: {unknown[0]!r} is neither one of {sorted(classical)} nor a loaded checkpoint")
+        raise ValueError(f"methods: {unknown[0]!r} is neither one of {sorted(classical)} nor a loaded checkpoint "
+                         f"(nor a combination of one: {', '.join(baselines.COMBINED)})")
     if not methods:
         raise ValueError("methods: expected at least one method")
     pairs, triplets = PairDataset(root, "test"), TripletDataset(root, "test")

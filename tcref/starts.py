@@ -46,19 +46,24 @@ def align_from_starts(F_r, S_r, D_r, K_r, F_q, S_q, K_q, starts, iterations=(16,
     lowest ``tcref.guard.mean_cost`` at level 0 (module docstring).
 
     Args:
-        as ``align_pyramid``, with ``starts`` ``(K, 4, 4)``: the starting poses ``T_q_r``, the same for
-            every pair (ties keep the earlier start).
+        as ``align_pyramid``, with ``starts`` ``(K, 4, 4)``, the starting poses ``T_q_r`` of every pair, or
+            ``(K, B, 4, 4)``, each pair's own (a keypoint method's answer beside the identity, say); ties keep
+            the earlier start. ``guard``: ``align_pyramid``'s, for every run, or a list of ``K``, one per start.
 
     Returns:
         iterates: the ``sum(iterations)`` poses ``(B, 4, 4)`` of the run kept for each pair, coarsest level first.
         kept: ``(B,)`` the index of the start kept.
     """
     check_tensor(starts, "starts", (4, 4))
-    if starts.dim() != 3 or len(starts) == 0:
-        raise ValueError(f"starts: expected shape (K, 4, 4) with K >= 1, got {tuple(starts.shape)}")
     B = F_r[0].shape[0]
+    if starts.dim() not in (3, 4) or len(starts) == 0 or (starts.dim() == 4 and starts.shape[1] != B):
+        raise ValueError(f"starts: expected shape (K, 4, 4) or (K, {B}, 4, 4) with K >= 1, got {tuple(starts.shape)}")
+    guards = list(guard) if isinstance(guard, (list, tuple)) else [guard] * len(starts)
+    if len(guards) != len(starts):
+        raise ValueError(f"guard: expected one rule per start ({len(starts)}), got {len(guards)}")
     runs = [align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=start.to(F_r[0]).expand(B, 4, 4),
-                          iterations=iterations, gamma=gamma, backend=backend, guard=guard) for start in starts]
+                          iterations=iterations, gamma=gamma, backend=backend, guard=rule)
+            for start, rule in zip(starts, guards)]
     level_0 = (F_r[0], None if S_r is None else S_r[0], D_r, K_r, F_q[0], None if S_q is None else S_q[0], K_q)
     with torch.no_grad():
         costs = torch.stack([mean_cost(*level_0, run[-1], gamma)[0] for run in runs], 1)  # (B, K)

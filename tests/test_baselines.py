@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from tcref import baselines, bench, se3
+from tcref import align, baselines, bench, se3
 from tcref.metrics import pose_errors
 from tcref.net import FeatureSaliencyNet
 
@@ -67,3 +67,20 @@ def test_network_pose_returns_a_pose_and_the_saliency_pyramid(scene):
     assert T.shape == (1, 4, 4) and T.dtype == torch.float64 and torch.isfinite(T).all()
     assert [s.shape[-2:] for s in S_r] == [(96, 160), (48, 80), (24, 40), (12, 20)] and len(S_q) == 4
     assert torch.allclose(T[0, :3, :3] @ T[0, :3, :3].T, torch.eye(3, dtype=torch.float64), atol=1e-5)
+
+
+def test_keypoints_and_direct_keeps_the_run_from_the_keypoints_answer_where_the_identity_is_out_of_reach():
+    """Pair 0 is 2.5 m forward, beyond the raw-intensity pyramid's basin from the identity; a keypoint answer 0.3 m
+    off brings it home (exact features of the rendered scene). Pair 1's keypoints gave up (the identity): it keeps the plain run from the identity."""
+    T_true = se3.exp(torch.tensor([[0.1, 0.0, 2.5, 0.0, 0.02, 0.0], [0.2, 0.0, 0.3, 0.0, 0.01, 0.0]],
+                                  dtype=torch.float64))
+    s = bench.analytic_scene(2, T_q_r=T_true, seed=44)
+    pyramids = (align.image_pyramid(s["F_r"]), None, s["D_r"], s["K"], align.image_pyramid(s["F_q"]), None, s["K"])
+    T_keypoints = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    T_keypoints[0] = T_true[0]
+    T_keypoints[0, 2, 3] -= 0.3
+    T, failed, scores = baselines.keypoints_and_direct(T_keypoints, *pyramids)
+    plain = baselines.direct_pose(*pyramids)[0]
+    assert pose_errors(plain, T_true)[0][0] > 0.25  # the identity alone fails pair 0
+    assert pose_errors(T, T_true)[0].max() < 1e-3 and not failed.any()
+    assert torch.equal(T[1], plain[1]) and set(scores) == {"cost", "valid", "levels"}

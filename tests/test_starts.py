@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from tcref import align, se3, starts
-from tcref.guard import mean_cost
+from tcref.guard import cost_guard, mean_cost
 from tcref.bench import analytic_scene
 from test_align import errors, pyramid_args
 
@@ -39,3 +39,25 @@ def test_align_from_starts_keeps_the_run_of_lowest_cost():
     assert all(torch.equal(T[b], runs[k][i][b]) for i, T in enumerate(iterates) for b, k in enumerate(kept.tolist()))
     with pytest.raises(ValueError, match="starts"):
         starts.align_from_starts(*args, poses[0])
+
+
+def test_each_pair_may_have_starts_of_its_own_and_each_start_its_guard():
+    """Per-pair starts ``(K, B, 4, 4)``: the identity for both pairs, then a start 0.3 m from each pair's own truth
+    (2.5 m forward, 2.5 m back). Each pair keeps its own near start; the same as running the starts pair by pair."""
+    T_true = se3.exp(torch.tensor([[0.1, 0.0, 2.5, 0.0, 0.02, 0.0], [0.0, 0.05, -2.5, 0.01, 0.0, 0.0]],
+                                  dtype=torch.float64))
+    scene = analytic_scene(batch=2, T_q_r=T_true, seed=44)
+    args = pyramid_args(scene)
+    own = torch.stack([torch.eye(4, dtype=torch.float64).expand(2, 4, 4), T_true.clone()])  # (2, B, 4, 4)
+    own[1, :, 2, 3] -= 0.3 * torch.sign(T_true[:, 2, 3])
+    iterates, kept = starts.align_from_starts(*args, own, guard=[None, cost_guard])
+    assert errors(iterates[-1], T_true)[0].max() < 1e-3 and kept[0] == 1
+    for b in range(2):
+        one = [x[b:b + 1] if isinstance(x, torch.Tensor) else [level[b:b + 1] for level in x] if x is not None
+               else None for x in args]
+        alone, kept_alone = starts.align_from_starts(*one, own[:, b], guard=[None, cost_guard])
+        assert kept_alone.item() == kept[b] and torch.allclose(alone[-1][0], iterates[-1][b], atol=1e-12)
+    with pytest.raises(ValueError, match="guard"):
+        starts.align_from_starts(*args, own, guard=[None])
+    with pytest.raises(ValueError, match="starts"):
+        starts.align_from_starts(*args, own[:, :1])

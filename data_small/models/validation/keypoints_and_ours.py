@@ -1,0 +1,56 @@
+"""Keypoints and learned features together: which way to combine SIFT + PnP with Ours' pyramid, chosen on a
+validation town. Per pair, SIFT + PnP's answer (the identity where it gave up) is a second start of the pyramid
+beside the identity; the variants differ in the guard (tcref.guard) of each run and in how one end is kept:
+
+- pnp start:            the pyramid from PnP's answer alone (guarded or plain)
+- pnp where it answered: PnP's start (guarded) where PnP answered, the plain pyramid from the identity elsewhere
+- lower cost of both:   both runs, the end of lower level-0 cost per valid pixel kept (tcref.starts.align_from_starts)
+- oracle:               of both runs, the end nearer the truth (a bound, not a method)
+
+Within 0.25 m, all pairs / night pairs. Run from the repository root:
+python data_small/models/validation/keypoints_and_ours.py TOWN CHECKPOINT"""
+import sys
+
+import numpy as np
+import torch
+
+from tcref import align, baselines
+from tcref.data import PairDataset
+from tcref.evaluate import collate_frames
+from tcref.guard import cost_guard
+from tcref.metrics import pose_errors
+from tcref.net import FeatureSaliencyNet
+from tcref.starts import align_from_starts
+
+torch.set_num_threads(1)
+pairs = PairDataset(sys.argv[1], "test")
+net = FeatureSaliencyNet.load(sys.argv[2]).eval()
+night = np.array(["night" in (pairs[i]["condition_r"] + pairs[i]["condition_q"]) for i in range(len(pairs))])
+t_m = {}
+with torch.no_grad():
+    for start in range(0, len(pairs), 16):
+        items = [pairs[i] for i in range(start, min(start + 16, len(pairs)))]
+        r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
+        T_true = torch.stack([torch.as_tensor(item["T_q_r"]) for item in items])
+        T_pnp, failed, _ = baselines.sift_pnp(r["rgb"], r["depth"], r["K"], q["rgb"], q["K"])
+        F_r, S_r, F_q, S_q = baselines.network_outputs(net, r["rgb"], q["rgb"])
+        args = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
+        identity = torch.eye(4, dtype=torch.float64).expand_as(T_pnp)
+        ends = {"sift + pnp": T_pnp, "ours (plain, identity)": align.align_pyramid(*args)[-1]}
+        for name, rule in (("guarded", cost_guard), ("plain", None)):
+            ends[f"pnp start, {name}"] = align.align_pyramid(*args, T_init=T_pnp.float(), guard=rule)[-1]
+            for first in ("plain", "guarded"):
+                key = f"lower cost: identity {first}, pnp {name}"
+                ends[key] = align_from_starts(*args, torch.stack([identity, T_pnp]),
+                                              guard=[None if first == "plain" else cost_guard, rule])[0][-1]
+        ends["pnp where it answered (guarded), else ours"] = torch.where(
+            failed[:, None, None], ends["ours (plain, identity)"], ends["pnp start, guarded"])
+        for name, T in ends.items():
+            t_m.setdefault(name, []).append(pose_errors(T.double(), T_true)[0])
+        both = torch.stack([t_m["ours (plain, identity)"][-1], t_m["pnp start, guarded"][-1]])
+        t_m.setdefault("oracle: nearer of ours and pnp start, guarded", []).append(both.min(0).values)
+print(f"# {sys.argv[1]}, {sys.argv[2]}: {len(pairs)} pairs ({night.sum()} with a night frame); within 0.25 m, "
+      "all / night")
+for name, values in t_m.items():
+    within = torch.cat(values).numpy() <= 0.25
+    print(f"{name:<52}{within.mean():>8.1%} /{within[night].mean():>6.1%}")
