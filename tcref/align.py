@@ -65,26 +65,20 @@ damps :math:`H` by :math:`10^{-6}\,\mathrm{tr}(H)/6` (an empty or non-finite sys
 reference pixels by more than a quarter of the image (RMS) is shortened to that. Neither changes
 the step of a well-posed system measurably; together they keep every pose finite.
 
-**Two backends** (the ``backend`` argument of :func:`align`). ``"reference"`` runs
-:func:`reference_iterations`, these equations as tensor operations, differentiated by
-autograd: what a reader copies, and what every other path is tested against. ``"compiled"``
-runs the same arithmetic as compiled CPU loops with an analytic backward pass
-(``tcref.unrolled``, over the numba loops of ``tcref.compiled``): a few passes over the
-pixels per iteration instead of a dozen tensor operations, equal to the reference to
-rounding (``tests/test_unrolled.py``). ``"auto"`` (the default) takes the compiled loops
-where they can run (CPU float32/float64 tensors, no gradient of the depth or the
-intrinsics) and the reference elsewhere (CUDA, gradients of the depth or the intrinsics,
-or a copy of this file without ``unrolled.py`` beside it). The compiled backend (and numba)
-is imported at its first use, never by ``import tcref.align``. Second derivatives
-(``create_graph=True``) need ``backend="reference"``: the compiled backward pass is not itself
-differentiable, and says so. Both backends solve the 6×6 system and update the pose in
-float64 and round each pose to the features' dtype.
+**Two backends** (``backend`` of :func:`align`). ``"reference"`` runs :func:`reference_iterations`,
+these equations as tensor operations differentiated by autograd: what a reader copies, and what
+every other path is tested against. ``"compiled"`` runs the same arithmetic as numba loops with an
+analytic backward pass (``tcref.unrolled``, imported at its first use, never by ``import
+tcref.align``), equal to the reference to rounding. ``"auto"`` takes the compiled loops where they
+can run (CPU tensors, no gradient of the depth or the intrinsics, ``unrolled.py`` beside this file)
+and the reference elsewhere; second derivatives need ``"reference"``. Both solve the 6×6 system and
+update the pose in float64, and round each pose to the features' dtype.
 
-**Inputs from outside tcref** (:func:`check_inputs`, both backends). The query may have another
-size than the reference (valid means inside the *query*). Depth that is not finite (NaN, inf: holes
-of a stereo or a depth sensor) is invalid, like 0. A pair whose features, saliency or ``T_init`` are
-not all finite has every iterate NaN, its flag; the batch's other pairs are unaffected. ``K`` must
-be a pinhole matrix (``tcref.camera.check_intrinsics``), else a ``ValueError`` names it.
+**Inputs from outside tcref** (both backends). The query may have another size than the reference
+(valid means inside the *query*). Depth that is not finite (holes of a stereo or a depth sensor) is
+invalid, like 0. A pair whose features, saliency or ``T_init`` are not all finite has every iterate
+NaN, its flag; the batch's other pairs are unaffected. ``K`` must be a pinhole matrix
+(``tcref.camera.check_intrinsics``), else a ``ValueError`` names it.
 
 **Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting from the
 last estimate of the coarser one (:func:`align_pyramid`). The guard (``tcref.guard``) and several
@@ -98,7 +92,7 @@ import torch
 import torch.nn.functional as F
 
 from . import camera, se3, warp
-from .checks import check_batch, check_image, check_tensor
+from .checks import check_batch, check_image, check_tensor, finite_batch
 from .robust import huber
 from .solver import DAMPING, MAX_STEP, limit_step, solve, step_metric
 
@@ -139,18 +133,13 @@ def depth_pyramid(depth, levels=4):
         list of ``levels`` tensors ``(B, 1, H // 2^l, W // 2^l)``, finest first, 0 where invalid.
     """
     check_image(depth, "depth", channels=1)
-    pyramid = [valid_depth(depth)]
+    pyramid = [camera.valid_depth(depth)]
     for _ in range(levels - 1):
         valid = (pyramid[-1] > 0).to(depth.dtype)
         total = F.avg_pool2d(pyramid[-1] * valid, 2)  # (B, 1, H/2, W/2) sum / 4
         count = F.avg_pool2d(valid, 2)  # (B, 1, H/2, W/2) valid fraction
         pyramid.append(torch.where(count > 0, total / count.clamp(min=0.25), 0.0))
     return pyramid
-
-
-def valid_depth(depth):
-    """``depth`` with every pixel that is not a positive, finite depth set to 0 (invalid)."""
-    return torch.where(torch.isfinite(depth) & (depth > 0), depth, 0.0)
 
 
 def reference_jacobian(F_r, D_r, K_r):
@@ -230,8 +219,9 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
 
 
 def check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
-    """Validate one level's inputs (``ValueError`` naming the argument); fill in unit saliency, the identity ``T_init``
-    and :func:`valid_depth`; cast to ``F_r``'s dtype and device. Returns ``F_q, S_r, S_q, D_r, K_r, K_q, T_init``."""
+    """Validate one level's shapes (``ValueError`` naming the argument), fill in unit saliency and the identity
+    ``T_init``, cast to ``F_r``'s dtype and device: ``F_q, S_r, S_q, D_r, K_r, K_q, T_init``. The values of ``K`` and
+    ``D_r`` are :func:`align`'s to check (``tcref.camera.check_intrinsics``, ``tcref.camera.valid_depth``)."""
     check_image(F_r, "F_r")
     check_image(F_q, "F_q", channels=F_r.shape[1])
     B = F_r.shape[0]
@@ -248,14 +238,11 @@ def check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
         check_tensor(x, name, shape)
         if x.dim() != 3:
             raise ValueError(f"{name}: expected shape (B, {shape[0]}, {shape[1]}), got {tuple(x.shape)}")
-    camera.check_intrinsics(K_r, "K_r")
-    camera.check_intrinsics(K_q, "K_q")
     for name, x in (("S_r", S_r), ("D_r", D_r), ("K_r", K_r), ("F_q", F_q), ("S_q", S_q),
                     ("K_q", K_q), ("T_init", T_init)):
         check_batch("F_r", F_r, name, x)
     cast = dict(dtype=F_r.dtype, device=F_r.device)
-    return (F_q.to(**cast), S_r.to(**cast), S_q.to(**cast), valid_depth(D_r).to(**cast), K_r.to(**cast),
-            K_q.to(**cast), T_init.to(**cast))
+    return tuple(x.to(**cast) for x in (F_q, S_r, S_q, D_r, K_r, K_q, T_init))
 
 
 def _compiled_backend():
@@ -294,30 +281,29 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
     Raises:
         ValueError: an argument of the wrong shape, or intrinsics with skew (:func:`check_inputs`).
     """
+    return align_pyramid([F_r], None if S_r is None else [S_r], D_r, K_r, [F_q], None if S_q is None else [S_q], K_q,
+                         T_init, (iterations,), gamma, backend)  # the pyramid of one level
+
+
+def _iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma, backend):
+    """One level's iterations on checked inputs, by ``backend`` (:func:`align`)."""
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
-    F_q, S_r, S_q, D_r, K_r, K_q, T = check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init)
-    finite = torch.stack([torch.isfinite(x).flatten(1).all(1) for x in (F_r, S_r, F_q, S_q, T)]).all(0)  # (B,)
-    if not finite.all():  # run those pairs on zeros, so that every number and gradient stays finite; then flag them
-        F_r, S_r, F_q, S_q = (torch.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0) for x in (F_r, S_r, F_q, S_q))
-        T = torch.where(finite[:, None, None], T, torch.eye(4, dtype=T.dtype, device=T.device))
     compiled = None if backend == "reference" else _compiled_backend()
     if backend == "compiled" and compiled is None:
         raise ValueError("backend='compiled': the compiled backend (unrolled.py) is not beside align.py")
     if compiled is not None and (backend == "compiled" or compiled.supports(F_r, D_r, K_r, K_q)):
-        iterates = compiled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
-    else:
-        iterates = reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
-    return iterates if finite.all() else [torch.where(finite[:, None, None], T, torch.nan) for T in iterates]
+        return compiled.iterate(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
+    return reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma)
 
 
 def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16, 12, 8, 4),
                   gamma=GAMMA, backend="auto", guard=None):
     r"""Coarse-to-fine registration over the feature pyramid (paper §4: 16, 12, 8, 4 iterations).
 
-    Runs :func:`align` on levels ``L-1, ..., 0``, each starting from the last pose of the
-    coarser level, with ``K`` from ``tcref.camera.scale_intrinsics`` and ``D_r`` from
-    :func:`depth_pyramid`.
+    Runs each level's iterations (:func:`align`'s backend) on levels ``L-1, ..., 0``, each starting from
+    the last pose of the coarser level, with ``K`` from ``tcref.camera.scale_intrinsics`` and ``D_r``
+    from :func:`depth_pyramid`; a pair with a non-finite input at any level is flagged NaN (module docstring).
 
     Args:
         F_r, F_q: lists of ``L`` feature maps ``(B, C, H/2^l, W/2^l)`` and ``(B, C, H_q/2^l, W_q/2^l)``,
@@ -346,27 +332,33 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
     if guard is not None and not callable(guard):
         raise ValueError(f"guard: expected None or a function guard(finer, start, end, gamma) such as "
                          f"tcref.guard.cost_guard, got {guard!r}")
-    depths = depth_pyramid(D_r, levels)
-    inputs = []  # per level, finest first: the arguments of align
+    camera.check_intrinsics(K_r=K_r, K_q=K_q)  # once: the levels' intrinsics are these, scaled
+    depths = depth_pyramid(D_r, levels)  # camera.valid_depth once, at level 0
+    inputs = []  # per level, finest first: align's arguments, checked (F_r, S_r, D_r, K_r, F_q, S_q, K_q)
     for level in range(levels):
         if depths[level].shape[-2:] != F_r[level].shape[-2:]:
             raise ValueError(f"F_r[{level}]: expected size {tuple(depths[level].shape[-2:])} "
                              f"(D_r halved {level} times), got {tuple(F_r[level].shape[-2:])}")
-        inputs.append((F_r[level], S_r[level], depths[level], camera.scale_intrinsics(K_r, level),
-                       F_q[level], S_q[level], camera.scale_intrinsics(K_q, level)))
+        F_q_l, S_r_l, S_q_l, D_l, K_r_l, K_q_l, T_start = check_inputs(
+            F_r[level], S_r[level], depths[level], camera.scale_intrinsics(K_r, level), F_q[level], S_q[level],
+            camera.scale_intrinsics(K_q, level), T_init)  # T_start: the checked T_init, of the coarsest level last
+        inputs.append([F_r[level], S_r_l, D_l, K_r_l, F_q_l, S_q_l, K_q_l])
+    finite = finite_batch(*(x for level in inputs for x in (level[0], level[1], level[4], level[5])), T_start)  # (B,)
+    if not finite.all():  # run those pairs on zeros, so that every number and gradient stays finite; flag them last
+        for level in inputs:
+            level[0], level[1], level[4], level[5] = (torch.nan_to_num(level[i], nan=0.0, posinf=0.0, neginf=0.0)
+                                                      for i in (0, 1, 4, 5))
+        T_start = torch.where(finite[:, None, None], T_start, torch.eye(4).to(T_start))
     iterates = []
     for level in reversed(range(levels)):
-        start = iterates[-1] if iterates else T_init
-        steps = align(*inputs[level], T_init=start, iterations=iterations[levels - 1 - level], gamma=gamma,
-                      backend=backend)
+        start = iterates[-1] if iterates else T_start
+        steps = _iterate(*inputs[level], start, iterations[levels - 1 - level], gamma, backend)
         if guard is not None and level > 0 and steps:
-            if start is None:
-                start = torch.eye(4, dtype=steps[-1].dtype, device=steps[-1].device).expand_as(steps[-1])
             with torch.no_grad():
-                keep = guard(inputs[level - 1], start, steps[-1], gamma)  # (B,)
+                keep = guard(tuple(inputs[level - 1]), start, steps[-1], gamma)  # (B,)
             steps = [torch.where(keep[:, None, None], T, start.to(T.dtype)) for T in steps]
         iterates += steps
-    return iterates
+    return iterates if finite.all() else [torch.where(finite[:, None, None], T, torch.nan) for T in iterates]
 
 
 def photometric_error(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):
@@ -391,6 +383,8 @@ def photometric_error(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):
 def photometric_terms(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma):
     """:func:`photometric_error`'s cost, residual and weight, and the valid mask ``(B, 1, H, W)`` they used."""
     F_q, S_r, S_q, D_r, K_r, K_q, T_q_r = check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r)
+    camera.check_intrinsics(K_r=K_r, K_q=K_q)
+    D_r = camera.valid_depth(D_r)
     C = F_r.shape[1]
     uv, valid = warp.warp_coords(D_r, K_r, K_q, T_q_r, query_size=F_q.shape[-2:])  # (B, H, W, 2), (B, 1, H, W)
     sampled = warp.sample(torch.cat([F_q, S_q], 1), uv)  # (B, C+1, H, W)

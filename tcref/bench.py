@@ -11,9 +11,10 @@ writing one such function and listing it.
   ``tcref.align``), timed in the same run (interleaved), and their ratio.
 - ``registration_backward``: median milliseconds of a forward + backward pass of one
   pyramid registration with respect to all features and saliency (the training cost).
-- ``guard_and_starts``: ms per registration of ``align_pyramid`` plain, with its guard, and
+- ``guard_and_starts``: ms per registration of ``align_pyramid`` plain, with its guard,
   :func:`tcref.starts.align_from_starts` from the 9 starts of ``tcref.starts.START_GRID`` with the
-  guard (B = 8, C = 16), interleaved, and their ratios to the plain pyramid.
+  guard, SIFT + PnP, and SIFT + Ours (SIFT + PnP, then ``tcref.baselines.keypoints_and_direct``)
+  (B = 8, C = 16), interleaved, and their ratios to the plain pyramid.
 - ``training``: training triplets/s (:func:`training_throughput`), full and VO loss, next to
   the same step with the solver's ``backend="reference"``, and their ratio.
 
@@ -139,17 +140,26 @@ def _milliseconds(function):
 
 
 def measure_guard_and_starts(args):
-    """ms per registration (B = 8, C = 16) of the plain pyramid, the guarded one and 9 guarded starts, interleaved,
-    at each thread count."""
+    """ms per registration (B = 8, C = 16) of the plain pyramid, the guarded one, 9 guarded starts, SIFT + PnP and
+    SIFT + Ours, interleaved, at each thread count."""
     return [_guard_and_starts(args, threads) for threads in args.threads]
 
 
 def _guard_and_starts(args, threads):
+    from tcref import baselines  # here: it loads OpenCV
+
     torch.set_num_threads(threads)
     inputs, _ = _pyramid_inputs(8, 16)
+    rgb_r, rgb_q = inputs[0][0][:, :3], inputs[4][0][:, :3]  # three of the feature channels, as an RGB pair
+    keypoints = (rgb_r.double(), inputs[2].double(), inputs[3].double(), rgb_q.double(), inputs[6].double())
+
+    def sift_and_ours():
+        return baselines.keypoints_and_direct(baselines.sift_pnp(*keypoints)[0], *inputs)
+
     runs = {"plain": lambda: align.align_pyramid(*inputs),
             "guarded": lambda: align.align_pyramid(*inputs, guard=cost_guard),
-            "9_starts_guarded": lambda: align_from_starts(*inputs, START_GRID, guard=cost_guard)}
+            "9_starts_guarded": lambda: align_from_starts(*inputs, START_GRID, guard=cost_guard),
+            "sift_pnp": lambda: baselines.sift_pnp(*keypoints), "sift_and_ours": sift_and_ours}
     times = {name: [] for name in runs}
     with torch.no_grad():
         for run in runs.values():  # warm-up
@@ -160,10 +170,12 @@ def _guard_and_starts(args, threads):
     ms = {name: statistics.median(t) for name, t in times.items()}
     print(f"guard, starts threads={threads} B=8 C=16: plain {ms['plain']:.2f} ms, guarded {ms['guarded']:.2f} ms "
           f"({ms['guarded'] / ms['plain']:.2f}x), 9 starts guarded {ms['9_starts_guarded']:.2f} ms "
-          f"({ms['9_starts_guarded'] / ms['plain']:.1f}x)", flush=True)
+          f"({ms['9_starts_guarded'] / ms['plain']:.1f}x), SIFT + PnP {ms['sift_pnp']:.2f} ms, SIFT + Ours "
+          f"{ms['sift_and_ours']:.2f} ms ({ms['sift_and_ours'] / ms['plain']:.1f}x)", flush=True)
     return dict(threads=threads, batch=8, channels=16, **{f"{k}_ms_per_registration": round(v, 3) for k, v in ms.items()},
                 guarded_over_plain=round(ms["guarded"] / ms["plain"], 2),
-                starts_over_plain=round(ms["9_starts_guarded"] / ms["plain"], 2))
+                starts_over_plain=round(ms["9_starts_guarded"] / ms["plain"], 2),
+                sift_and_ours_over_plain=round(ms["sift_and_ours"] / ms["plain"], 2))
 
 
 def measure_registration(args):

@@ -22,6 +22,8 @@ for :math:`p = (x, y, z)`: the subscript is the camera whose intrinsics :math:`K
 :math:`u' = \pi_{K_q}(T_{q,r}\, \pi_{K_r}^{-1}(u, D_r(u)))`.
 """
 
+import math
+
 import torch
 
 from .checks import check_image, check_tensor
@@ -31,23 +33,27 @@ from .checks import check_image, check_tensor
 MIN_DEPTH = 1e-6
 
 
-def check_intrinsics(K, name="K"):
-    """Check that ``K`` ``(..., 3, 3)`` is the pinhole matrix of this module: ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``
-    with finite entries and positive focal lengths. A skew or a last row other than ``[0, 0, 1]`` is not modelled
+def check_intrinsics(**intrinsics):
+    """Check that each ``K`` ``(..., 3, 3)`` of ``intrinsics`` (by the name of the argument it was, e.g. ``K_r=K_r``) is
+    the pinhole matrix of this module, ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``, finite, with positive focal lengths. A skew or a last row other than ``[0, 0, 1]`` is not modelled
     by :func:`project` and :func:`backproject`, which read only ``fx, fy, cx, cy`` (nor by the compiled backend):
     ``tcref.align`` calls this on its inputs, so that such a ``K`` is an error there, not silently misread.
 
     Raises:
-        ValueError: naming ``name`` and what was expected.
+        ValueError: naming the argument and what was expected.
     """
-    check_tensor(K, name, (3, 3))
-    K = K.detach()
-    zeros = K[..., [0, 1, 2, 2], [1, 0, 0, 1]]  # (..., 4) the skew, K[1, 0] and the last row's first two
-    if not (torch.isfinite(K).all() and (zeros == 0).all() and (K[..., 2, 2] == 1).all()
-            and (K[..., 0, 0] > 0).all() and (K[..., 1, 1] > 0).all()):
-        raise ValueError(f"{name}: expected finite pinhole intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with "
-                         f"fx, fy > 0 (no skew), got {K.reshape(-1, 3, 3)[0].tolist()}"
-                         + (f" (first of {K.reshape(-1, 3, 3).shape[0]})" if K.dim() > 2 else ""))
+    for name, K in intrinsics.items():
+        check_tensor(K, name, (3, 3))
+        for fx, skew, cx, zero, fy, cy, *last_row in K.detach().reshape(-1, 9).tolist():  # few numbers: Python is fastest
+            if not (all(map(math.isfinite, (fx, cx, fy, cy))) and fx > 0 and fy > 0 and skew == zero == 0
+                    and last_row == [0, 0, 1]):
+                raise ValueError(f"{name}: expected finite pinhole intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
+                                 f"with fx, fy > 0 (no skew), got {[[fx, skew, cx], [zero, fy, cy], last_row]}")
+
+
+def valid_depth(depth):
+    """``depth`` with NaN and infinite pixels set to 0 (invalid, as every depth <= 0 is); itself if all are finite."""
+    return depth if torch.isfinite(depth.sum()) else torch.where(torch.isfinite(depth), depth, 0.0)
 
 
 def _fxfycxcy(K):
@@ -143,6 +149,8 @@ def scale_intrinsics(K, level):
     check_tensor(K, "K", (3, 3))
     if not isinstance(level, int) or level < 0:
         raise ValueError(f"level: expected an int >= 0, got {level!r}")
+    if level == 0:
+        return K.clone()  # exactly: (c + 1/2) - 1/2 may round
     s = 2.0 ** -level
     K_l = K.clone()
     K_l[..., 0, 0] = K[..., 0, 0] * s

@@ -43,3 +43,10 @@ def check_batch(name_a, a, name_b, b, dims=1):
     if a.shape[:dims] != b.shape[:dims]:
         raise ValueError(f"{name_a} and {name_b}: batch shapes differ, "
                          f"{tuple(a.shape[:dims])} vs {tuple(b.shape[:dims])}")
+
+
+def finite_batch(*tensors):
+    """``(B,)`` bool: whether every value of each batch element of ``tensors`` (each ``(B, ...)``, one dtype) is finite."""
+    if torch.isfinite(torch.stack([x.sum() for x in tensors])).all():  # the fast path (an overflow takes the other)
+        return torch.ones(len(tensors[0]), dtype=torch.bool, device=tensors[0].device)
+    return torch.stack([torch.isfinite(x).flatten(1).all(1) for x in tensors]).all(0)

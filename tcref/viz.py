@@ -15,7 +15,8 @@ from tcref.baselines import label
 from tcref.metrics import condition_order, condition_pair
 
 COLOURS = {"identity": "0.6", "orb_pnp": "tab:orange", "sift_pnp": "tab:brown", "intensity": "tab:purple",
-           "handcrafted": "tab:olive", "warmstart": "tab:cyan", "ours_vo": "tab:blue", "ours": "tab:red"}  # method -> matplotlib colour
+           "handcrafted": "tab:olive", "warmstart": "tab:cyan", "ours_vo": "tab:blue", "ours": "tab:red",
+           "sift_ours": "tab:pink"}  # method -> matplotlib colour
 LEVEL_COLOURS = ("tab:red", "tab:green", "tab:orange", "tab:blue")  # levels 0 .. 3 (paper's figure)
 
 

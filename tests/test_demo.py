@@ -10,12 +10,13 @@ def test_demo_on_a_few_bundled_pairs(tmp_path, capsys):
     out = tmp_path / "demo"
     assert cli.main(["demo", "--out", str(out), "--max-pairs", "3", "--max-triplets", "1", "--quiet"]) == 0
     printed = capsys.readouterr().out
-    for label in ("Identity", "ORB + PnP", "SIFT + PnP", "Raw intensity", "Hand-made", "Warm start", "Ours (VO)", "Ours"):
+    for label in ("Identity", "ORB + PnP", "SIFT + PnP", "Raw intensity", "Hand-made", "Warm start", "Ours (VO)", "Ours",
+                  "SIFT + Ours"):
         assert label in printed
     results = json.loads((out / "results.json").read_text())
     assert results["pairs"] == 3 and results["triplets"] == 1
     assert list(results["methods"]) == ["identity", "orb_pnp", "sift_pnp", "intensity", "handcrafted", "warmstart",
-                                        "ours_vo", "ours"]
+                                        "ours_vo", "ours", "sift_ours"]
     assert (out / "cumulative_accuracy.png").stat().st_size > 10_000
     assert "started at the true pose" in printed and "truth 0,0,8,4" in printed
     assert list(results["ceiling"]) == ["intensity", "handcrafted", "warmstart", "ours_vo", "ours"]
