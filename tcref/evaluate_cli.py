@@ -6,7 +6,8 @@ from pathlib import Path
 
 from tcref.files import check_output
 
-METHODS = ("identity", "orb_pnp", "sift_pnp", "intensity", "handcrafted", "warmstart", "ours_vo", "ours")  # baselines.NAMES
+METHODS = ("identity", "orb_pnp", "sift_pnp", "intensity", "handcrafted", "warmstart", "ours_vo", "ours",
+           "sift_ours")  # baselines.NAMES
 ITERATIONS = (16, 12, 8, 4)  # tcref.baselines.ITERATIONS, the paper's, coarsest level first
 DEFAULT_CHECKPOINTS = ("data_small/models/warmstart.pt", "data_small/models/ours.pt", "data_small/models/ours_vo.pt")
 
