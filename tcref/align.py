@@ -130,7 +130,7 @@ def depth_pyramid(depth, levels=4):
         levels: number of levels, >= 1.
 
     Returns:
-        list of ``levels`` tensors ``(B, 1, H // 2^l, W // 2^l)``, finest first, 0 where invalid.
+        list of ``levels`` tensors ``(B, 1, H // 2^l, W // 2^l)``, finest first (NaN and inf made 0).
     """
     check_image(depth, "depth", channels=1)
     pyramid = [camera.valid_depth(depth)]
