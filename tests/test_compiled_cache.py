@@ -22,7 +22,7 @@ import numpy as np
 from tcref.compiled import jit, pixels_backward
 
 assert jit.PACKAGE.is_relative_to({copy!r}), jit.PACKAGE  # the copy, not the tree under test
-one, zero = np.ones(1), np.zeros(1)
+one, zero = np.ones(1, {dtype!r}), np.zeros(1, {dtype!r})
 d_S_q = np.empty(1)
 pixels_backward.weigh_backward(one, one, 4 * one, np.zeros((2, 1)), one, 1.0, one, np.zeros((2, 1)), np.zeros(1),
                                d_S_q, np.empty((2, 1)), np.empty(1))
@@ -37,10 +37,10 @@ def copy(tmp_path):
     return tmp_path
 
 
-def run(copy, **environment):
+def run(copy, dtype="float64", **environment):
     """The probe's ``d_S_q`` in a fresh process on the copy, and whether it announced a compilation."""
     env = {**os.environ, "PYTHONPATH": str(copy), "NUMBA_CACHE_DIR": "", **environment}
-    done = subprocess.run([sys.executable, "-c", PROBE.format(copy=str(copy))], cwd=copy, env=env,
+    done = subprocess.run([sys.executable, "-c", PROBE.format(copy=str(copy), dtype=dtype)], cwd=copy, env=env,
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     return float(done.stdout), "tcref: compiling the solver's loops" in done.stderr
@@ -59,6 +59,13 @@ def test_an_edit_of_a_callee_in_another_file_recompiles(copy):
     edit_huber_weight(copy)
     assert run(copy) == (1.0, True)
     assert run(copy) == (1.0, False)
+
+
+def test_a_process_that_finds_cached_code_compiles_another_specialisation_silently(copy):
+    """Only the first process after a fresh copy or an edit announces (a notebook kernel that compiles the float32
+    loops after a test compiled the float64 ones must not print to its stored stderr)."""
+    assert run(copy) == (0.5, True)
+    assert run(copy, dtype="float32") == (0.5, False)
 
 
 def test_where_the_cache_folder_cannot_be_written_nothing_is_cached(copy):

@@ -17,8 +17,11 @@ per-user or ``NUMBA_CACHE_DIR`` folders) this package could not clear its files 
 in every process and nothing is cached (``CACHE_OFF`` says why). A process that was already running
 when a file changed still runs (and may cache) the code it imported.
 
-The first compilation of a process prints one line to stderr (:data:`ANNOUNCEMENT`), through numba's
-event API (``numba:compile`` starts only where no cached code was found).
+The first compilation prints one line to stderr (:data:`ANNOUNCEMENT`), through numba's event API
+(``numba:compile`` starts only where no cached code was found): in a process that found the cache
+empty (a fresh copy, an edited source) or off. A process that finds cached code and compiles one
+more specialisation (another dtype, another CPU name) stays silent, so that a notebook's stored
+outputs do not depend on which process compiled first.
 """
 
 import hashlib
@@ -74,6 +77,7 @@ def cache_is_empty():
     return CACHE_OFF is None and not any((PACKAGE / "__pycache__").glob("*.nbi"))
 
 
+ANNOUNCE = CACHE_OFF is not None or cache_is_empty()  # decided at import, before this process compiles anything
 ANNOUNCEMENT = "tcref: compiling the solver's loops (numba, " + (
     "about a minute, once)" if CACHE_OFF is None else f"about a minute; not cached: {CACHE_OFF})")
 
@@ -85,7 +89,7 @@ class Announcer(event.Listener):
 
     def on_start(self, notice):
         function = getattr(notice.data["dispatcher"], "py_func", None)  # a dispatcher of another kind may have none
-        if not self.announced and getattr(function, "__module__", "").startswith(__package__ + "."):
+        if ANNOUNCE and not self.announced and getattr(function, "__module__", "").startswith(__package__ + "."):
             self.announced = True
             print(ANNOUNCEMENT, file=sys.stderr, flush=True)
 
