@@ -83,7 +83,6 @@ def main(args):
         raise ValueError(f"--data {args.data}: is a file; expected a dataset folder (manifest.json inside)")
     out = Path(args.out or Path(args.data) / "results")
     check_output(out, "--out", folder=True)
-    check_output(out / "results.json", "--out")  # and, when the folder exists, that it takes files
     iterations, fallback = parse_iterations(args.iterations), parse_fallback(args.fallback)
     if not (Path(args.data) / "manifest.json").is_file():
         raise FileNotFoundError(f"{Path(args.data) / 'manifest.json'}: no dataset there; make one with "

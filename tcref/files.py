@@ -34,14 +34,14 @@ def check_output(path, option, folder=False):
 
     Raises:
         ValueError: naming ``option`` and ``path``, when ``path`` is a folder where a file is
-        expected (a file where a folder is expected), a parent of it is a file, or its
-        nearest existing folder cannot be written.
+        expected (a file where a folder is expected), a parent of it is a file, or the folder it
+        would be written in (itself, for an existing folder) cannot be written.
     """
     path = Path(path)
     if path.exists() and path.is_dir() != folder:
         expected = "a folder" if folder else "a file name"
         raise ValueError(f"{option} {path}: is a {'file' if folder else 'folder'}; expected {expected}")
-    parent = path.parent
+    parent = path if folder and path.is_dir() else path.parent  # an existing folder must take files itself
     while not parent.exists():
         parent = parent.parent
     if not parent.is_dir():
