@@ -214,7 +214,7 @@ def train_run(args, device, rank, world, dataset):
                               f"--resume continues the run")
     if loss == "full" and not (args.init or args.resume) and rank == 0:
         print("warning: the full loss from random weights diverges; start from the warm start, "
-              "--init data_small/models/warmstart.pt (data_small/models/README.md, "Training")", file=sys.stderr)
+              "--init data_small/models/warmstart.pt (data_small/models/README.md, 'Training')", file=sys.stderr)
 
     torch.manual_seed(seed)
     net = FeatureSaliencyNet(widths).to(device)
