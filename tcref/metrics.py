@@ -151,9 +151,10 @@ def keyframe_score(saliency, level=KEYFRAME_LEVEL):
     r"""Saliency-based keyframe score (paper §6, future work): :math:`\mathrm{mean}_u S^l(u)` per image.
 
     The saliency maps depend on one image only, so they can judge a frame before it is
-    ever registered: a frame whose saliency is low everywhere (dominated by what the
-    network learned to ignore, e.g. cars and people) lends a registration little weight
-    and is a poor map keyframe.
+    ever registered. The score compares frames under one network: a constant factor on
+    the saliency does not change a registration (it cancels in the Gauss-Newton step), so
+    a low score says that the network trusts less of this frame than of others, not that
+    the frame's pixels weigh less in its own registration (notebook 10).
 
     Args:
         saliency: list of ``(B, 1, H_l, W_l)`` maps, ``[0]`` finest.
