@@ -1,9 +1,9 @@
 r"""Several starts: the registration pyramid from several poses, keeping per pair the best end.
 
 A deviation from the paper, which starts every registration at the identity. The plain
-pyramid ends where its coarse levels take it, whatever the start, so several starts would
-end alike; with the guard (``tcref.guard.cost_guard``) a start near the
-truth is kept, so starts spread over the likely poses stay apart. :func:`align_from_starts`
+pyramid's coarse levels can pull even a start near the truth away; with the guard
+(``tcref.guard.cost_guard``) such a start is kept, so starts spread over the likely poses
+find more pairs (``data_small/models/README.md``, "Several starts"). :func:`align_from_starts`
 runs the pyramid from each start and keeps, per pair, the end of lowest cost per valid pixel
 at level 0,
 
