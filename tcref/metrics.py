@@ -148,7 +148,7 @@ KEYFRAME_LEVEL = 3  # the coarsest level, where the registration's basin is deci
 
 
 def keyframe_score(saliency, level=KEYFRAME_LEVEL):
-    r"""Saliency-based keyframe score (paper §6, future work): :math:`\mathrm{mean}_u S^l(u)` per image.
+    r"""Saliency-based keyframe score (paper §5, Discussion: future work): :math:`\mathrm{mean}_u S^l(u)` per image.
 
     The saliency maps depend on one image only, so they can judge a frame before it is
     ever registered. The score compares frames under one network: a constant factor on
