@@ -166,6 +166,9 @@ def training_triplets(data):
     if not roots:
         raise ValueError(f"--data: expected a dataset root or several joined by commas, got {data!r}")
     towns = [TripletDataset(root, "train") for root in roots]
+    for root, town in zip(roots, towns):
+        if not len(town):
+            raise ValueError(f"--data {root}: has no training triplets (made with make-data --only test?)")
     return towns[0] if len(towns) == 1 else torch.utils.data.ConcatDataset(towns)
 
 

@@ -170,6 +170,28 @@ def test_make_data_is_deterministic_refuses_to_overwrite_and_keeps_models(tmp_pa
     assert sorted(tmp_path.iterdir()) == [first, second]  # no temporary folder left behind
 
 
+def test_make_data_only_renders_one_split_with_the_files_of_the_whole_dataset(tmp_path, capsys):
+    """``--only test`` / ``--only train``: that split's traversals and index files byte-identical
+    to a whole render's, nothing of the other; a training run on a test-only town is refused."""
+    whole = tmp_path / "whole"
+    writer.generate(whole, seed=3, size="tiny", workers=1, progress=False)
+    for split, other in (("test", "train"), ("train", "test")):
+        part = tmp_path / split
+        assert cli(["make-data", "--size", "tiny", "--seed", "3", "--only", split, "--workers", "1",
+                    "--out", str(part)]) == 0
+        files = sorted(str(p.relative_to(part)) for p in part.rglob("*") if p.is_file())
+        assert not any(f.startswith(f"{other}_0") for f in files)
+        compared = [f for f in files if f.startswith(split)]
+        assert len(compared) >= 8 and f"{split}_triplets.txt" in compared
+        _, mismatch, errors = filecmp.cmpfiles(whole, part, compared, shallow=False)
+        assert not mismatch and not errors
+        assert f"--only {split}" in (part / "README.md").read_text()
+    assert len(data.load_triplets(tmp_path / "train", "train")) > 0  # the sampler saw the same poses
+    assert data.load_triplets(tmp_path / "test", "train") == []
+    assert cli(["train", "--data", str(tmp_path / "test"), "--out", str(tmp_path / "net.pt"), "--steps", "1"]) == 2
+    assert "no training triplets" in capsys.readouterr().err
+
+
 def test_make_data_scale_2_renders_the_same_town_at_twice_the_resolution(tmp_path):
     """``--scale 2``: the same drives (poses), K by the pyramid rule run upwards, and images and
     SGM depth that, reduced 2x2, agree with the bundled scale's (checked against ``scale_intrinsics``

@@ -4,6 +4,7 @@
     python -m tcref make-data --out data_small --force      # rebuild it in place (keeps models/, any other file)
     python -m tcref make-data --size tiny --out /tmp/tiny   # a few frames, for tests
     python -m tcref make-data --seed 3 --scale 2 --out val_town_x2   # 320x192 images (not bundled)
+    python -m tcref make-data --seed 3 --scale 4 --only test --out val_pairs_x4   # the test pairs alone, 640x384
 
 The same seed gives byte-identical files (on one machine and library versions), with any
 number of ``--workers``.
@@ -27,6 +28,9 @@ def configure_parser(parser):
     parser.add_argument("--scale", type=int, default=1,
                         help="images of SCALE x 160x96, the same town and drives (default 1, the bundled data; "
                              "2: 320x192, whose pyramid's coarsest level is 40x24)")
+    parser.add_argument("--only", choices=("train", "test"),
+                        help="render one split: test gives the test pairs (a validation town) at a third of the "
+                             "cost, with the same files as the whole dataset's (default: both)")
     parser.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
 
 
@@ -35,7 +39,7 @@ def main(args):
     start = time.perf_counter()
     check_output(args.out, "--out", folder=True)
     manifest = writer.generate(args.out, seed=args.seed, size=args.size, workers=args.workers, force=args.force,
-                               scale=args.scale)
+                               scale=args.scale, only=args.only)
     stats = manifest["statistics"]
     print(f"wrote {stats['frames']} frames, {stats['train_triplets']['count']} train triplets, "
           f"{stats['test_triplets']['count']} test triplets and {stats['test_pairs']['count']} test pairs "

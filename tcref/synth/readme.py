@@ -17,12 +17,17 @@ def render(manifest):
     width, height = manifest["image_size"]
     scale = manifest.get("scale", 1)  # absent in manifests written before make-data --scale
     scale_option = f" --scale {scale}" if scale != 1 else ""
+    splits = manifest.get("splits", list(manifest["towns"]))  # absent in manifests written before make-data --only
+    if len(splits) == 1:
+        scale_option += f" --only {splits[0]}"
     K = manifest["camera"]["K"]
     towns, sampling = manifest["towns"], manifest["sampling"]
     sequences = manifest["sequences"]
     lines_sequences = "\n".join(f"| `{s['name']}` | {s['split']} | {s['condition']} | {s['frames']} |"
                                 for s in sequences)
     train, test = towns["train"], towns["test"]
+    only_line = (f"- Made with `--only {splits[0]}`: the frames of the {splits[0]} town alone; the other "
+                 "town's traversals are not rendered.\n" if len(splits) == 1 else "")
     conditions = "\n".join(f"- **{c.name}**: {c.description}" for c in CONDITIONS.values())
     depth = stats["sgm_depth"]
     depth_rows = "\n".join(_depth_row(name, depth[name]) for name in ["all"] + [c for c in CONDITIONS if c in depth])
@@ -60,7 +65,7 @@ consistency uses `T_r0_r1`, the relative pose within one traversal.
   {_plural(train['bends'], 'bend')} and a frame every ~{train['frame_spacing_m']:g} m; **test**, town seed
   {test['seed']}, a different town, a {test['route_length_m']:.0f} m route with
   {_plural(test['bends'], 'bend')} and a frame every ~{test['frame_spacing_m']:g} m.
-{triplet_line('train_triplets')}
+{only_line}{triplet_line('train_triplets')}
 {triplet_line('test_triplets')}
 - `test_pairs`: {stats['test_pairs']['count']} pairs (r0, q) of the test triplets, for the benchmark.
 

@@ -79,15 +79,19 @@ def town_seed(seed, split):
     return seed + (TEST_TOWN_OFFSET if split == "test" else 0)
 
 
-def plan(seed, size, scale=1):
-    """The traversals of a dataset of ``size`` (a key of :data:`SIZES`) from ``seed``, images at ``scale``."""
+def plan(seed, size, scale=1, only=None):
+    """The traversals of a dataset of ``size`` (a key of :data:`SIZES`) from ``seed``, images at ``scale``;
+    with ``only`` ("train" or "test") those of that split alone."""
     if size not in SIZES:
         raise ValueError(f"size: expected one of {sorted(SIZES)}, got {size!r}")
     if not isinstance(scale, int) or scale < 1:
         raise ValueError(f"scale: expected an int >= 1 (images of scale x {rig.WIDTH}x{rig.HEIGHT}), got {scale!r}")
+    if only is not None and only not in SIZES[size]:
+        raise ValueError(f"only: expected None or one of {sorted(SIZES[size])}, got {only!r}")
     return [Traversal(f"{split}_{number:02d}_{condition}", split, condition, number, town_seed(seed, split), spec,
                       scale)
-            for split, spec in SIZES[size].items() for number, condition in enumerate(spec.conditions)]
+            for split, spec in SIZES[size].items() if only in (None, split)
+            for number, condition in enumerate(spec.conditions)]
 
 
 _cache = {}  # per process and generation: towns and traversals already built
@@ -181,7 +185,7 @@ def _pool(workers):
                 os.environ[name] = value
 
 
-def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True, scale=1):
+def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True, scale=1, only=None):
     """Render the dataset into the folder ``out``.
 
     Args:
@@ -194,6 +198,9 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True,
         progress: show a tqdm progress bar.
         scale: images of ``scale`` times 160×96 (the bundled data: 1), the same town and drives;
             the stereo matcher's disparity range grows with it (the nearest depth stays 1.9 m).
+        only: ``None`` (both towns), or ``"test"`` / ``"train"``: that split alone, its frames,
+            triplets and pairs byte-identical to those of the whole dataset; the other split's
+            triplet file is empty. ``"test"`` makes a validation town at a third of the cost.
 
     Returns:
         the manifest (dict) that was written.
@@ -205,7 +212,7 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True,
         raise FileExistsError(f"--out {out}: folder is not empty (--force replaces the files make-data writes there)")
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
-    traversals = plan(seed, size, scale)
+    traversals = plan(seed, size, scale, only)
     _cache.clear()  # build every town anew, as a worker process does
     counts = {t: rig.frame_count(t.plan.route_length, t.plan.spacing) for t in traversals}
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -213,7 +220,7 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True,
     tmp.chmod(0o755)  # mkdtemp makes it private
     try:
         poses, errors = _render_all(tmp, traversals, counts, workers, progress)
-        manifest = _write_index(tmp, seed, size, scale, traversals, poses, errors)
+        manifest = _write_index(tmp, seed, size, scale, traversals, poses, errors, only)
         if out.exists():  # --force: replace what this wrote, entry by entry, and leave the rest (models/)
             for entry in sorted(tmp.iterdir()):
                 old = out / entry.name
@@ -287,7 +294,7 @@ def _triplet_statistics(triplets, poses, conditions):
             "across_conditions": round(float(across), 3)}
 
 
-def _write_index(folder, seed, size, scale, traversals, poses, errors):
+def _write_index(folder, seed, size, scale, traversals, poses, errors, only=None):
     """Poses, intrinsics, triplets, pairs, manifest.json and README.md; returns the manifest."""
     K = rig.intrinsics(scale)
     for t in traversals:
@@ -300,7 +307,7 @@ def _write_index(folder, seed, size, scale, traversals, poses, errors):
         members = [t for t in traversals if t.split == split]
         rng = np.random.default_rng([town_seed(seed, split), 3])
         triplets = pairs.sample_triplets({t.name: poses[t.name] for t in members}, rng,
-                                         members[0].plan.triplets_per_frame)
+                                         members[0].plan.triplets_per_frame) if members else []
         (folder / f"{split}_triplets.txt").write_text(
             "# sequence r0 r1 sequence_q q   (frame indices; T_q_r0 from poses.txt is ground truth)\n"
             + "".join(" ".join(str(v) for v in row) + "\n" for row in triplets))
@@ -333,6 +340,8 @@ def _write_index(folder, seed, size, scale, traversals, poses, errors):
                      "r1_offsets": list(pairs.R1_OFFSETS), "baseline_scale_m": pairs.BASELINE_SCALE},
         "statistics": statistics,
     }
+    if only:  # make-data --only; absent otherwise, so that the bundled manifest stays as it was
+        manifest["splits"] = [only]
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     (folder / "README.md").write_text(readme.render(manifest))
     return manifest
