@@ -30,7 +30,7 @@ def configure_parser(parser):
                              "2: 320x192, whose pyramid's coarsest level is 40x24)")
     parser.add_argument("--only", choices=("train", "test"),
                         help="render one split: test gives the test pairs (a validation town) at a third of the "
-                             "cost, with the same files as the whole dataset's (default: both)")
+                             "frames, with the same files as the whole dataset's (default: both)")
     parser.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
 
 

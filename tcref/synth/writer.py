@@ -200,7 +200,7 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True,
             the stereo matcher's disparity range grows with it (the nearest depth stays 1.9 m).
         only: ``None`` (both towns), or ``"test"`` / ``"train"``: that split alone, its frames,
             triplets and pairs byte-identical to those of the whole dataset; the other split's
-            triplet file is empty. ``"test"`` makes a validation town at a third of the cost.
+            triplet file is empty. ``"test"`` makes a validation town at a third of the frames.
 
     Returns:
         the manifest (dict) that was written.
