@@ -6,6 +6,8 @@ beside the identity; the variants differ in the guard (tcref.guard) of each run 
 - pnp where it answered: PnP's start (guarded) where PnP answered, the plain pyramid from the identity elsewhere
 - lower cost of both:   both runs, the end of lower level-0 cost per valid pixel kept (tcref.starts.align_from_starts)
 - oracle:               of both runs, the end nearer the truth (a bound, not a method)
+- from level 2 / 1:     PnP's start (and, for the lower cost, both starts) with no iterations on the coarsest
+                        level, or on the two coarsest (iterations 0,12,8,4 or 0,0,8,4; added for #31)
 
 Within 0.25 m, all pairs / night pairs. Run from the repository root:
 python data_small/models/validation/keypoints_and_ours.py TOWN CHECKPOINT"""
@@ -43,6 +45,11 @@ with torch.no_grad():
                 key = f"lower cost: identity {first}, pnp {name}"
                 ends[key] = align_from_starts(*args, torch.stack([identity, T_pnp]),
                                               guard=[None if first == "plain" else cost_guard, rule])[0][-1]
+        for first_level, its in (("level 2", (0, 12, 8, 4)), ("level 1", (0, 0, 8, 4))):
+            ends[f"pnp start, guarded, from {first_level}"] = align.align_pyramid(
+                *args, T_init=T_pnp.float(), guard=cost_guard, iterations=its)[-1]
+            ends[f"lower cost: identity plain, pnp guarded, from {first_level}"] = align_from_starts(
+                *args, torch.stack([identity, T_pnp]), iterations=its, guard=[None, cost_guard])[0][-1]
         ends["pnp where it answered (guarded), else ours"] = torch.where(
             failed[:, None, None], ends["ours (plain, identity)"], ends["pnp start, guarded"])
         for name, T in ends.items():
