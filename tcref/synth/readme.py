@@ -16,10 +16,10 @@ def render(manifest):
     stats = manifest["statistics"]
     width, height = manifest["image_size"]
     scale = manifest.get("scale", 1)  # absent in manifests written before make-data --scale
-    scale_option = f" --scale {scale}" if scale != 1 else ""
+    options = f" --scale {scale}" if scale != 1 else ""
     splits = manifest.get("splits", list(manifest["towns"]))  # absent in manifests written before make-data --only
     if len(splits) == 1:
-        scale_option += f" --only {splits[0]}"
+        options += f" --only {splits[0]}"
     K = manifest["camera"]["K"]
     towns, sampling = manifest["towns"], manifest["sampling"]
     sequences = manifest["sequences"]
@@ -51,7 +51,7 @@ semi-global matching on a rendered stereo pair, semantic labels and exact camera
 Rebuild it, byte for byte on the same machine and library versions, in a few minutes on two
 cores (`--force` replaces the dataset but keeps `models/`, the trained checkpoints):
 
-    python -m tcref make-data --seed {manifest['seed']}{scale_option} --out data_small --force
+    python -m tcref make-data --seed {manifest['seed']}{options} --out data_small --force
 
 Read it with `tcref.data`: `load_manifest`, `load_frame`, `load_poses`, `load_triplets`,
 `load_pairs`, `TripletDataset`, `PairDataset`. The ground truth between traversals

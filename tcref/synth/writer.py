@@ -220,7 +220,7 @@ def generate(out, seed=0, size="bundled", workers=2, force=False, progress=True,
     tmp.chmod(0o755)  # mkdtemp makes it private
     try:
         poses, errors = _render_all(tmp, traversals, counts, workers, progress)
-        manifest = _write_index(tmp, seed, size, scale, traversals, poses, errors, only)
+        manifest = _write_index(tmp, seed, size, scale, traversals, poses, errors)
         if out.exists():  # --force: replace what this wrote, entry by entry, and leave the rest (models/)
             for entry in sorted(tmp.iterdir()):
                 old = out / entry.name
@@ -294,7 +294,7 @@ def _triplet_statistics(triplets, poses, conditions):
             "across_conditions": round(float(across), 3)}
 
 
-def _write_index(folder, seed, size, scale, traversals, poses, errors, only=None):
+def _write_index(folder, seed, size, scale, traversals, poses, errors):
     """Poses, intrinsics, triplets, pairs, manifest.json and README.md; returns the manifest."""
     K = rig.intrinsics(scale)
     for t in traversals:
@@ -340,8 +340,9 @@ def _write_index(folder, seed, size, scale, traversals, poses, errors, only=None
                      "r1_offsets": list(pairs.R1_OFFSETS), "baseline_scale_m": pairs.BASELINE_SCALE},
         "statistics": statistics,
     }
-    if only:  # make-data --only; absent otherwise, so that the bundled manifest stays as it was
-        manifest["splits"] = [only]
+    rendered = [split for split in SIZES[size] if any(t.split == split for t in traversals)]
+    if rendered != list(SIZES[size]):  # make-data --only; absent otherwise, so the bundled manifest stays as it was
+        manifest["splits"] = rendered
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     (folder / "README.md").write_text(readme.render(manifest))
     return manifest
