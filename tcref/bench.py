@@ -15,6 +15,9 @@ writing one such function and listing it.
   :func:`tcref.starts.align_from_starts` from the 9 starts of ``tcref.starts.START_GRID`` with the
   guard, SIFT + PnP, and SIFT + Ours (SIFT + PnP, then ``tcref.baselines.keypoints_and_direct``)
   (B = 8, C = 16), interleaved, and their ratios to the plain pyramid.
+- ``iterations``: ms per registration of the plain pyramid (B = 8, C = 16) at 160×96 and 320×192 with
+  16/12/8/4 iterations and at 320×192 with 128/96/64/32 (the schedule chosen there), interleaved, and
+  their ratios to the first.
 - ``training``: training triplets/s (:func:`training_throughput`), full and VO loss, next to
   the same step with the solver's ``backend="reference"``, and their ratio.
 
@@ -120,9 +123,9 @@ BATCHES = (1, 8)
 CHANNELS = (1, 16)
 
 
-def _pyramid_inputs(batch, channels, requires_grad=False):
-    """float32 pyramids of :func:`analytic_scene` at 160×96, unit saliency, as ``align_pyramid`` args."""
-    scene = analytic_scene(batch=batch, channels=channels, dtype=torch.float32, seed=1)
+def _pyramid_inputs(batch, channels, requires_grad=False, height=96, width=160):
+    """float32 pyramids of :func:`analytic_scene` (160×96 by default), unit saliency, as ``align_pyramid`` args."""
+    scene = analytic_scene(batch=batch, channels=channels, height=height, width=width, dtype=torch.float32, seed=1)
     F_r, F_q = align.image_pyramid(scene["F_r"]), align.image_pyramid(scene["F_q"])
     S_r = [torch.ones_like(f[:, :1]) for f in F_r]
     S_q = [torch.ones_like(f[:, :1]) for f in F_q]
@@ -137,6 +140,19 @@ def _milliseconds(function):
     start = time.perf_counter()
     function()
     return 1e3 * (time.perf_counter() - start)
+
+
+def _interleaved(runs, repeats, batch):
+    """``{name: median ms per registration}`` of ``runs`` (``{name: function of a batch}``), each warmed up once,
+    then timed ``repeats`` times in turn, so that a slow spell of the machine falls on all of them."""
+    times = {name: [] for name in runs}
+    with torch.no_grad():
+        for run in runs.values():  # warm-up
+            run()
+        for _ in range(repeats):
+            for name, run in runs.items():
+                times[name].append(_milliseconds(run) / batch)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def measure_guard_and_starts(args):
@@ -160,14 +176,7 @@ def _guard_and_starts(args, threads):
             "guarded": lambda: align.align_pyramid(*inputs, guard=cost_guard),
             "9_starts_guarded": lambda: align_from_starts(*inputs, START_GRID, guard=cost_guard),
             "sift_pnp": lambda: baselines.sift_pnp(*keypoints), "sift_and_ours": sift_and_ours}
-    times = {name: [] for name in runs}
-    with torch.no_grad():
-        for run in runs.values():  # warm-up
-            run()
-        for _ in range(args.baseline_repeats):
-            for name, run in runs.items():
-                times[name].append(_milliseconds(run) / 8)
-    ms = {name: statistics.median(t) for name, t in times.items()}
+    ms = _interleaved(runs, args.baseline_repeats, 8)
     print(f"guard, starts threads={threads} B=8 C=16: plain {ms['plain']:.2f} ms, guarded {ms['guarded']:.2f} ms "
           f"({ms['guarded'] / ms['plain']:.2f}x), 9 starts guarded {ms['9_starts_guarded']:.2f} ms "
           f"({ms['9_starts_guarded'] / ms['plain']:.1f}x), SIFT + PnP {ms['sift_pnp']:.2f} ms, SIFT + Ours "
@@ -176,6 +185,31 @@ def _guard_and_starts(args, threads):
                 guarded_over_plain=round(ms["guarded"] / ms["plain"], 2),
                 starts_over_plain=round(ms["9_starts_guarded"] / ms["plain"], 2),
                 sift_and_ours_over_plain=round(ms["sift_and_ours"] / ms["plain"], 2))
+
+
+SCHEDULES = (((160, 96), (16, 12, 8, 4)), ((320, 192), (16, 12, 8, 4)), ((320, 192), (128, 96, 64, 32)))
+
+
+def measure_iterations(args):
+    """ms per registration (B = 8, C = 16) of the plain pyramid at 160×96 and 320×192 with the paper's 16/12/8/4
+    iterations, and at 320×192 with 8× them (128/96/64/32, chosen there on a validation town: ``evaluate
+    --iterations``), interleaved, at each thread count, and their ratios to the first."""
+    rows = []
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        runs = {}
+        for (width, height), iterations in SCHEDULES:
+            inputs, _ = _pyramid_inputs(8, 16, height=height, width=width)
+            runs[f"{width}x{height} {','.join(map(str, iterations))}"] = (
+                lambda inputs=inputs, iterations=iterations: align.align_pyramid(*inputs, iterations=iterations))
+        ms = _interleaved(runs, args.baseline_repeats, 8)
+        first = next(iter(ms.values()))
+        print(f"iterations    threads={threads} B=8 C=16: " + ", ".join(
+            f"{name} {v:.2f} ms ({v / first:.1f}x)" for name, v in ms.items()), flush=True)
+        rows.append(dict(threads=threads, batch=8, channels=16,
+                         ms_per_registration={k: round(v, 3) for k, v in ms.items()},
+                         over_first={k: round(v / first, 2) for k, v in ms.items()}))
+    return rows
 
 
 def measure_registration(args):

@@ -13,14 +13,16 @@ MEASUREMENTS = {  # name -> its function in tcref.bench, (args) -> JSON-serialis
     "registration": "measure_registration",
     "registration_backward": "measure_registration_backward",
     "guard_and_starts": "measure_guard_and_starts",
+    "iterations": "measure_iterations",
     "training": "measure_training",
 }
 
 
 def configure_parser(parser):
     parser.description = ("Speed: ms per registration (compiled next to reference backend), its forward + backward, "
-                          "the guard and the starts, and training triplets/s; printed and written as JSON. With the "
-                          "defaults it takes roughly 5 minutes on 2 CPU cores (--only and --repeats shorten it).")
+                          "the guard and the starts, the iterations at 320×192, and training triplets/s; printed and "
+                          "written as JSON. With the defaults it takes roughly 6 minutes on 2 CPU cores (--only and --repeats "
+                          "shorten it).")
     parser.add_argument("--out", type=Path, default=Path("bench.json"), help="JSON file to write (default: %(default)s)")
     parser.add_argument("--only", nargs="+", choices=list(MEASUREMENTS),
                         help="run only these measurements (default: all, in this order)")
