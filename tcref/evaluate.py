@@ -72,6 +72,17 @@ def collate_frames(frames):
             for field in ("rgb", "depth", "K", "labels", "T_w_c")}
 
 
+def pair_batches(pairs, pair_ids=None, batch_size=16):
+    """The pairs ``pair_ids`` (default: all) of a ``PairDataset`` in batches of ``batch_size``:
+    ``(ids, items, r, q, T_true)``, with ``r``, ``q`` from :func:`collate_frames` and ``T_true`` ``(B, 4, 4)`` float64."""
+    pair_ids = list(range(len(pairs))) if pair_ids is None else pair_ids
+    for start in range(0, len(pair_ids), batch_size):
+        ids = pair_ids[start:start + batch_size]
+        items = [pairs[i] for i in ids]
+        r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
+        yield ids, items, r, q, torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
+
+
 def frame_keys(row):
     """The frames of a row of ``PairDataset.pairs`` ``(sequence_r, r, sequence_q, q)`` or of
     ``TripletDataset.triplets`` ``(sequence_r, r0, r1, sequence_q, q)``, each as ``(sequence, index)``:
@@ -140,10 +151,7 @@ def network_accuracy(net, pairs, pair_ids, batch_size=16, iterations=baselines.I
     was_training, device = net.training, next(net.parameters()).device
     net.eval()
     t_m, r_deg, ceiling_t_m = [], [], []
-    for start in range(0, len(pair_ids), batch_size):
-        items = [pairs[i] for i in pair_ids[start:start + batch_size]]
-        r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
-        T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
+    for _, _, r, q, T_true in pair_batches(pairs, pair_ids, batch_size):
         F_r, S_r, F_q, S_q = baselines.network_outputs(net, r["rgb"].to(device), q["rgb"].to(device))
         inputs = (F_r, S_r, r["depth"].float().to(device), r["K"].float().to(device), F_q, S_q,
                   q["K"].float().to(device))
@@ -218,12 +226,8 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     ceiling = {m: {schedule_key(s): [] for s in ceiling_schedules(iterations)} for m in methods if m in baselines.DIRECT}
     conditions_r, conditions_q, saliency = [], [], {m: {} for m in methods if m in networks}
     done = {m: {} for m in methods}  # (frame key r, frame key q) -> T_q_r of every registration made
-    for start in range(0, len(pair_ids), batch_size):
-        batch = pair_ids[start:start + batch_size]
-        items = [pairs[i] for i in batch]
-        r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
+    for batch, items, r, q, T_true in pair_batches(pairs, pair_ids, batch_size):
         keys = [tuple(frame_keys(pairs.pairs[i])) for i in batch]  # (key r, key q)
-        T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
         for key, error in zip(("t_m", "r_deg"), pose_errors(torch.eye(4, dtype=torch.float64).expand_as(T_true), T_true)):
             start_errors[key] += error.tolist()
         registered, from_truth = _register(methods, networks, r, q, T_true, iterations, guard, starts)

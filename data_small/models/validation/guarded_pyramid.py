@@ -10,7 +10,7 @@ import torch
 from tcref import align, se3
 from tcref.baselines import network_outputs
 from tcref.data import PairDataset
-from tcref.evaluate import collate_frames
+from tcref.evaluate import pair_batches
 from tcref.guard import cost_guard
 from tcref.metrics import pose_errors
 from tcref.net import FeatureSaliencyNet
@@ -25,10 +25,7 @@ for path in sys.argv[2:]:
     net = FeatureSaliencyNet.load(path).eval()
     t_m = {(guard, a): [] for guard in (False, True) for a in FRACTIONS}
     with torch.no_grad():
-        for start in range(0, len(pairs), 16):
-            items = [pairs[i] for i in range(start, min(start + 16, len(pairs)))]
-            r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
-            T_true = torch.stack([torch.as_tensor(item["T_q_r"], dtype=torch.float64) for item in items])
+        for _, _, r, q, T_true in pair_batches(pairs):
             F_r, S_r, F_q, S_q = network_outputs(net, r["rgb"], q["rgb"])
             for (guard, a), out in t_m.items():
                 T = align.align_pyramid(F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float(),

@@ -18,7 +18,7 @@ import torch
 
 from tcref import align, baselines
 from tcref.data import PairDataset
-from tcref.evaluate import collate_frames
+from tcref.evaluate import pair_batches
 from tcref.guard import cost_guard
 from tcref.metrics import pose_errors
 from tcref.net import FeatureSaliencyNet
@@ -30,10 +30,7 @@ net = FeatureSaliencyNet.load(sys.argv[2]).eval()
 night = np.array(["night" in (pairs[i]["condition_r"] + pairs[i]["condition_q"]) for i in range(len(pairs))])
 t_m = {}
 with torch.no_grad():
-    for start in range(0, len(pairs), 16):
-        items = [pairs[i] for i in range(start, min(start + 16, len(pairs)))]
-        r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
-        T_true = torch.stack([torch.as_tensor(item["T_q_r"]) for item in items])
+    for _, _, r, q, T_true in pair_batches(pairs):
         T_pnp, failed, _ = baselines.sift_pnp(r["rgb"], r["depth"], r["K"], q["rgb"], q["K"])
         F_r, S_r, F_q, S_q = baselines.network_outputs(net, r["rgb"], q["rgb"])
         args = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())

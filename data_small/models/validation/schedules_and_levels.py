@@ -14,7 +14,7 @@ import torch.nn.functional as F
 
 from tcref import align, baselines
 from tcref.data import PairDataset
-from tcref.evaluate import collate_frames
+from tcref.evaluate import pair_batches
 from tcref.guard import cost_guard
 from tcref.metrics import pose_errors
 from tcref.net import FeatureSaliencyNet
@@ -32,10 +32,7 @@ night = np.array(["night" in (pairs[i]["condition_r"] + pairs[i]["condition_q"])
 rules = {"plain": None, **({"guarded": cost_guard} if args.guard else {})}
 t_m = {}
 with torch.no_grad():
-    for start in range(0, len(pairs), 16):
-        items = [pairs[i] for i in range(start, min(start + 16, len(pairs)))]
-        r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
-        T_true = torch.stack([torch.as_tensor(item["T_q_r"]) for item in items])
+    for _, _, r, q, T_true in pair_batches(pairs):
         maps = baselines.network_outputs(net, r["rgb"], q["rgb"])  # F_r, S_r, F_q, S_q: lists, finest first
         for schedule in args.schedules:
             F_r, S_r, F_q, S_q = (x + [None] * (len(schedule) - len(x)) for x in maps)

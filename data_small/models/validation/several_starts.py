@@ -12,7 +12,7 @@ from tcref import align
 from tcref.baselines import network_outputs
 from tcref.starts import START_GRID
 from tcref.data import PairDataset
-from tcref.evaluate import collate_frames
+from tcref.evaluate import pair_batches
 from tcref.guard import cost_guard, mean_cost
 from tcref.metrics import pose_errors
 from tcref.net import FeatureSaliencyNet
@@ -25,10 +25,7 @@ SUBSETS = {"the identity": [0], "5 starts": [offsets.index(o) for o in ((0, 0), 
 night = np.array(["night" in (pairs[i]["condition_r"] + pairs[i]["condition_q"]) for i in range(len(pairs))])
 t_m, cost = {False: [], True: []}, {False: [], True: []}  # per guard: (pairs, starts)
 with torch.no_grad():
-    for start in range(0, len(pairs), 16):
-        items = [pairs[i] for i in range(start, min(start + 16, len(pairs)))]
-        r, q = collate_frames([item["r"] for item in items]), collate_frames([item["q"] for item in items])
-        T_true = torch.stack([torch.as_tensor(item["T_q_r"]) for item in items])
+    for _, items, r, q, T_true in pair_batches(pairs):
         F_r, S_r, F_q, S_q = network_outputs(net, r["rgb"], q["rgb"])
         args = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
         for guard in (False, True):
