@@ -33,7 +33,8 @@ def configure_parser(parser):
     parser.add_argument("--repeats", type=int, default=15, help="timed runs per configuration, their median "
                         "(default: %(default)s)")
     parser.add_argument("--baseline-repeats", type=int, default=5,
-                        help="timed runs of the reference backend, which is slower (default: %(default)s)")
+                        help="timed runs of the slower configurations: the reference backend, guard_and_starts and "
+                        "iterations (default: %(default)s)")
 
 
 def main(args):
