@@ -19,6 +19,22 @@ def test_evenly_spaced_subset():
     assert evaluate.evenly_spaced(9, 0) == []
 
 
+def test_pair_batches_collate_the_chosen_pairs_in_order():
+    from tcref.data import PairDataset
+    from tcref.files import bundled_root
+
+    pairs = PairDataset(bundled_root(), "test")
+    batches = list(evaluate.pair_batches(pairs, [3, 10, 200], batch_size=2))
+    assert [ids for ids, *_ in batches] == [[3, 10], [200]]
+    for ids, items, r, q, T_true in batches:
+        assert r["rgb"].shape[0] == q["K"].shape[0] == len(items) == len(ids) and T_true.dtype == torch.float64
+        for b, i in enumerate(ids):
+            assert torch.equal(T_true[b], torch.as_tensor(pairs[i]["T_q_r"], dtype=torch.float64))
+            assert torch.equal(r["rgb"][b], torch.as_tensor(pairs[i]["r"]["rgb"]))
+            assert torch.equal(q["depth"][b], torch.as_tensor(pairs[i]["q"]["depth"]))
+    assert sum(len(ids) for ids, *_ in evaluate.pair_batches(pairs, batch_size=100)) == len(pairs)  # default: all
+
+
 def test_cli_missing_data_folder(tmp_path, capsys):
     assert cli.main(["evaluate", "--data", str(tmp_path / "nowhere")]) == 2
     error = capsys.readouterr().err
