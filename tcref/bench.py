@@ -187,13 +187,15 @@ def _guard_and_starts(args, threads):
                 sift_and_ours_over_plain=round(ms["sift_and_ours"] / ms["plain"], 2))
 
 
-SCHEDULES = (((160, 96), (16, 12, 8, 4)), ((320, 192), (16, 12, 8, 4)), ((320, 192), (128, 96, 64, 32)))
+SCHEDULES = (((160, 96), (16, 12, 8, 4)), ((320, 192), (16, 12, 8, 4)), ((320, 192), (128, 96, 64, 32)),
+             ((320, 192), (256, 192, 128, 64)))
 
 
 def measure_iterations(args):
     """ms per registration (B = 8, C = 16) of the plain pyramid at 160×96 and 320×192 with the paper's 16/12/8/4
     iterations, and at 320×192 with 8× them (128/96/64/32, chosen there on a validation town: ``evaluate
-    --iterations``), interleaved, at each thread count, and their ratios to the first."""
+    --iterations``) and 16× (measured there, not adopted), interleaved, at each thread count, and their ratios to
+    the first."""
     rows = []
     for threads in args.threads:
         torch.set_num_threads(threads)
