@@ -196,7 +196,8 @@ class FeatureSaliencyNet(nn.Module):
     def load(cls, path, map_location="cpu"):
         """A network saved by ``tcref.train`` (``python -m tcref train``), in eval mode.
 
-        Its training settings are kept as ``net.recipe`` (``{}`` if the file has none).
+        Its training settings are kept as ``net.recipe`` (``{}`` if the file has none), and the size of the
+        images it was trained at as ``net.image_size`` ``(H, W)`` (``None`` if the file does not record it).
 
         Raises:
             FileNotFoundError: no such file. ValueError: naming the file, when it is not such a
@@ -212,6 +213,8 @@ class FeatureSaliencyNet(nn.Module):
         except (TypeError, RuntimeError) as error:
             raise ValueError(f"{path}: its weights do not fit a FeatureSaliencyNet ({type(error).__name__})") from None
         net.recipe = dict(checkpoint.get("train", {}).get("recipe", {}))
+        size = checkpoint.get("image_size")
+        net.image_size = (int(size[1]), int(size[0])) if size is not None else None  # (H, W) it was trained at
         return net.eval()
 
 

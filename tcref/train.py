@@ -172,6 +172,16 @@ def training_triplets(data):
     return towns[0] if len(towns) == 1 else torch.utils.data.ConcatDataset(towns)
 
 
+def training_image_size(dataset):
+    """``[W, H]`` of the images of a dataset of :func:`training_triplets` (its manifest's ``image_size``), recorded
+    in every checkpoint so that evaluation and the cascade (``tcref.cascade``) know the size a network learned at."""
+    towns = dataset.datasets if isinstance(dataset, torch.utils.data.ConcatDataset) else [dataset]
+    sizes = {tuple(town.manifest["image_size"]) for town in towns if hasattr(town, "manifest")}
+    if len(sizes) > 1:
+        raise ValueError(f"--data: the towns have images of different sizes {sorted(sizes)}; expected one size")
+    return list(sizes.pop()) if sizes else None
+
+
 def train_run(args, device, rank, world, dataset):
     """One run: ``args`` (``configure_parser``'s) on ``dataset``; returns whether it finished (not out of time)."""
     loss = args.loss or "full"
@@ -255,9 +265,12 @@ def train_run(args, device, rank, world, dataset):
                                         broadcast_buffers=False)  # optimizer_step averages them instead
     sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=seed)
 
+    image_size = training_image_size(dataset)
+
     def save(finished):
         if rank == 0:
             save_atomically({"kind": CHECKPOINT_KIND, "config": net.config, "model": net.state_dict(),
+                             "image_size": image_size,
                              "train": {"recipe": recipe, "parts": parts, "progress": dict(progress),
                                        "optimizer": None if finished else optimizer.state_dict()}}, args.out)
 

@@ -1,0 +1,155 @@
+r"""Register a user's own RGB-D pair: images as a user has them, any size, the best method measured.
+
+``tcref.register(rgb_r, depth_r, K_r, rgb_q, K_q=None)`` takes numpy arrays — RGB ``(H, W, 3)`` uint8,
+depth ``(H, W)`` metres (0, NaN and inf invalid), ``K`` ``(3, 3)`` — and returns a :class:`Registration`
+with ``T_q_r`` ``(4, 4)`` (``tcref.se3`` conventions: it maps reference-camera points into the query
+camera) and the confidence. ``python -m tcref register`` (``tcref.register_cli``) does the same from
+image files and draws the warp before and after.
+
+The default method is the best of those measured on the validation towns and the real pairs
+(``data_small/models/FINDINGS.md``): **SIFT + Ours with the cascade over input sizes**,
+
+1. SIFT + PnP-RANSAC with the reference depth at the input size (``tcref.baselines.pnp_pose``);
+2. the learned direct method from the identity through the cascade (``tcref.cascade``): the pair resized to
+   about the smallest size a bundled network was trained at, then twice that, up to the input's size, each
+   stage with the network trained nearest its size, from the pose of the stage before;
+3. the same direct method at the input's size from the keypoints' pose, guarded (``tcref.guard``);
+4. per pair the end of the lower cost per valid pixel at the input's size (``tcref.guard.mean_cost``).
+
+Other ``method`` values: ``"ours"`` (steps 2 and 4's cost only) and ``"sift_pnp"`` (step 1).
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from tcref import baselines, cascade
+from tcref.confidence import alignment_confidence
+from tcref.files import bundled_root
+from tcref.guard import cost_guard, mean_cost
+
+METHODS = ("sift_ours", "ours", "sift_pnp")  # register's methods, the default first
+NETWORKS = ("models/ours.pt", "models/scale2/ours_320x192_long.pt")  # in the bundled data_small/: 160x96, 320x192
+
+
+class Registration(NamedTuple):
+    T_q_r: np.ndarray  # (4, 4) float64, reference camera -> query camera
+    cost: float  # the cost of Eq. (photometric-error) per valid pixel at the answer (lower = better match)
+    valid: float  # the share of reference pixels that land inside the query at the answer
+    inliers: int  # SIFT + PnP's RANSAC inliers (0 where it gave up or did not run)
+    start: str  # where the kept answer started: "identity" (the cascade) or "keypoints"
+    sizes: list  # the (H, W) of each stage of the cascade, smallest first; the last is the size registered at
+    method: str
+
+
+def load_networks(paths=None):
+    """The networks of the cascade, by the size they were trained at: ``[(net, (H, W))]``, smallest first
+    (default: the bundled 160×96 Ours and 320×192 network, ``NETWORKS``, found from any folder)."""
+    from tcref.net import FeatureSaliencyNet
+
+    paths = [bundled_root() / path for path in NETWORKS] if paths is None else list(paths)
+    networks = []
+    for path in paths:
+        net = FeatureSaliencyNet.load(path)
+        if net.image_size is None:
+            raise ValueError(f"{path}: the checkpoint does not record the image size it was trained at")
+        networks.append((net, net.image_size))
+    if not networks:
+        raise ValueError("networks: expected at least one checkpoint")
+    return sorted(networks, key=lambda item: item[1][0] * item[1][1])
+
+
+def nearest_network(networks, size):
+    """The network of ``[(net, (H, W))]`` trained nearest ``size`` ``(H, W)`` (by the ratio of the areas)."""
+    area = size[0] * size[1]
+    return min(networks, key=lambda item: abs(np.log(area / (item[1][0] * item[1][1]))))[0]
+
+
+def _as_tensors(rgb_r, depth_r, K_r, rgb_q, K_q):
+    """Check a user's arrays and make tcref's batched tensors of them (``ValueError`` naming the argument)."""
+    images = {}
+    for name, rgb in (("rgb_r", rgb_r), ("rgb_q", rgb_q)):
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8 or min(rgb.shape[:2]) < 32:
+            raise ValueError(f"{name}: expected an (H, W, 3) uint8 RGB image of at least 32x32 pixels, got "
+                             f"{rgb.dtype} of shape {rgb.shape}")
+        images[name] = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float() / 255
+    depth_r = np.asarray(depth_r, dtype=np.float64)
+    if depth_r.shape != np.asarray(rgb_r).shape[:2]:
+        raise ValueError(f"depth_r: expected the reference image's size {np.asarray(rgb_r).shape[:2]} (H, W) in "
+                         f"metres, got shape {depth_r.shape}")
+    valid = np.isfinite(depth_r) & (depth_r > 0)
+    if valid.mean() < 0.01:
+        raise ValueError(f"depth_r: only {valid.sum()} of {valid.size} pixels have a valid depth (finite, > 0 m); "
+                         f"expected metres (a 16-bit PNG needs its depth scale, e.g. 1000 or TUM's 5000)")
+    intrinsics = {}
+    for name, K, rgb in (("K_r", K_r, rgb_r), ("K_q", K_q, rgb_q)):
+        K = np.asarray(K, dtype=np.float64)
+        H, W = np.asarray(rgb).shape[:2]
+        if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0 or K[0, 1] != 0 \
+                or not np.array_equal(K[2], [0, 0, 1]) or K[1, 0] != 0:
+            raise ValueError(f"{name}: expected pinhole intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with "
+                             f"fx, fy > 0, got {K.tolist()}")
+        if not (0 <= K[0, 2] <= W - 1 and 0 <= K[1, 2] <= H - 1):
+            raise ValueError(f"{name}: the principal point ({K[0, 2]:g}, {K[1, 2]:g}) is outside the {W}x{H} "
+                             f"image it belongs to; expected cx in [0, {W - 1}], cy in [0, {H - 1}] (pixels)")
+        intrinsics[name] = torch.from_numpy(K)[None].float()
+    depth = torch.from_numpy(np.where(valid, depth_r, 0.0))[None, None].float()
+    return images["rgb_r"], depth, intrinsics["K_r"], images["rgb_q"], intrinsics["K_q"]
+
+
+@torch.no_grad()
+def register_tensors(rgb_r, depth_r, K_r, rgb_q, K_q, networks, method="sift_ours", sizes=None):
+    """:func:`register` on one pair of tcref tensors (``(1, 3, H, W)`` in [0, 1], ``(1, 1, H, W)`` metres,
+    ``(1, 3, 3)``): ``(T_q_r (4, 4) float64 tensor, cost, valid, inliers, start, sizes)``.
+
+    ``networks``: ``[(net, (H, W))]`` of :func:`load_networks`; ``sizes``: the cascade's stage sizes (default
+    ``tcref.cascade.stage_sizes`` from the smallest network's size)."""
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    size = tuple(rgb_r.shape[-2:])
+    sizes = cascade.stage_sizes(size, networks[0][1]) if sizes is None else list(sizes)
+    T_keypoints, inliers = None, 0
+    if method in ("sift_ours", "sift_pnp"):
+        T_keypoints, inliers = baselines.pnp_pose(rgb_r[0], depth_r[0], K_r[0], rgb_q[0], K_q[0], detector="sift")
+        if method == "sift_pnp":
+            T = torch.eye(4, dtype=torch.float64) if T_keypoints is None else torch.from_numpy(T_keypoints)
+            return T, float("nan"), float("nan"), inliers, "keypoints", [size]
+    features = [lambda r, q, net=nearest_network(networks, s): baselines.network_outputs(net, r, q) for s in sizes]
+    stages = cascade.align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes)
+    iterates, level_0 = stages[-1]
+    ends = {"identity": iterates}
+    if T_keypoints is not None:
+        start = torch.from_numpy(T_keypoints)[None].float()
+        ends["keypoints"] = cascade.align_cascade(features[-1:], rgb_r, depth_r, K_r, rgb_q, K_q, sizes[-1:],
+                                                  T_init=start, guard=cost_guard)[0][0]
+    costs = {name: mean_cost(*level_0, run[-1])[0].item() for name, run in ends.items()}
+    kept = min(costs, key=lambda name: (costs[name], name != "identity"))  # ties keep the cascade's
+    scores = alignment_confidence(*level_0, ends[kept], cascade.STAGE_ITERATIONS)
+    return (ends[kept][-1][0].double(), costs[kept], scores["valid"].item(), inliers, kept, sizes)
+
+
+def register(rgb_r, depth_r, K_r, rgb_q, K_q=None, method="sift_ours", networks=None):
+    """Register a query image to a reference RGB-D image: their relative pose ``T_q_r``.
+
+    Args:
+        rgb_r: ``(H, W, 3)`` uint8 reference RGB. depth_r: ``(H, W)`` its depth in metres (0, NaN, inf invalid).
+        K_r: ``(3, 3)`` its pinhole intrinsics (pixels, centres at integers).
+        rgb_q: ``(H_q, W_q, 3)`` uint8 query RGB, any size. K_q: ``(3, 3)``; ``None`` for ``K_r`` (same camera).
+        method: ``"sift_ours"`` (default), ``"ours"`` or ``"sift_pnp"`` (module docstring).
+        networks: ``[(net, (H, W))]`` of :func:`load_networks`, ``None`` for the bundled ones.
+
+    Returns:
+        :class:`Registration`: ``.T_q_r`` ``(4, 4)`` float64 numpy, ``.cost`` (lower = a better match: on the
+        validation town, pairs within 0.25 m were told from the rest by it best of the scores), ``.valid``,
+        ``.inliers``, ``.start``, ``.sizes``, ``.method``.
+
+    Raises:
+        ValueError: naming the argument, for an image, depth or ``K`` that does not fit.
+    """
+    K_q = K_r if K_q is None else K_q
+    tensors = _as_tensors(rgb_r, depth_r, K_r, rgb_q, K_q)
+    networks = load_networks() if networks is None and method != "sift_pnp" else networks
+    T, cost, valid, inliers, start, sizes = register_tensors(*tensors, networks, method)
+    return Registration(T.numpy(), cost, valid, int(inliers), start, sizes, method)
