@@ -13,6 +13,7 @@ Consistency Loss*, CoRL 2020. Each equation of the paper has one home here:
 - ``tcref.losses``   transform consistency and transform accuracy losses
 - ``tcref.net``      the DispNet-like feature + saliency network
 - ``tcref.data``     reading the bundled dataset ``data_small/``
+- ``tcref.register`` a user's own RGB-D pair of any size -> ``T_q_r`` (``tcref.registration``)
 
 Run ``python -m tcref --help`` for the command line.
 """
@@ -23,3 +24,12 @@ __version__ = "0.1.0"
 # into a folder of one's own: SE(3), the camera and the warp, the Huber weight, the Gauss-Newton step's solve,
 # the reference registration (one level and the pyramid), the losses, and their argument checks.
 COPY_SET = ("checks.py", "se3.py", "camera.py", "warp.py", "robust.py", "solver.py", "align.py", "losses.py")
+
+
+def __getattr__(name):
+    """``tcref.register`` and ``tcref.Registration``, imported at their first use (``import tcref`` stays light)."""
+    if name in ("register", "Registration"):
+        from tcref import registration
+
+        return getattr(registration, name)
+    raise AttributeError(f"module 'tcref' has no attribute {name!r}")

@@ -13,8 +13,10 @@ import sys
 
 COMMANDS = {  # command -> (module, one-line help)
     "demo": ("tcref.demo", "relocalize the bundled test pairs with every method; print the table"),
+    "register": ("tcref.register_cli", "register your own RGB-D pair (image files, any size): T_q_r and a figure"),
     "train": ("tcref.train_cli", "train the feature + saliency network (the paper's schedule)"),
     "evaluate": ("tcref.evaluate_cli", "the relocalization benchmark: results.json and plots"),
+    "real-bench": ("tcref.real_bench_cli", "every method on a real stereo pair (Middlebury), cut and resized"),
     "bench": ("tcref.bench_cli", "speed: ms per registration, triplets/s of training (JSON)"),
     "make-data": ("tcref.synth.cli", "render the bundled dataset data_small/ from a seed"),
 }

@@ -38,9 +38,9 @@ import cv2
 import numpy as np
 import torch
 
-from tcref import align, confidence, starts as several_starts
+from tcref import align, cascade, confidence, starts as several_starts
 from tcref import handcrafted as handcrafted_features
-from tcref.guard import cost_guard
+from tcref.guard import cost_guard, mean_cost
 
 ITERATIONS = (16, 12, 8, 4)  # Gauss-Newton iterations per level, coarsest first (paper §4)
 GRAY = (0.299, 0.587, 0.114)  # ITU-R BT.601 luma weights of R, G, B
@@ -258,13 +258,59 @@ def network_pose(net, rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS):
     return T_q_r.double(), S_r, S_q
 
 
+TUNED_SIZE = (96, 160)  # (H, W) the classical direct methods' settings were chosen at, their cascade's first stage
+
+
+def network_at(entry, size):
+    """The network of ``entry`` for images of ``size`` ``(H, W)``: ``entry`` itself, or of a tuple of networks
+    of one kind (``tcref.evaluate.load_networks``) the one trained nearest that size (by the ratio of the areas)."""
+    if not isinstance(entry, tuple):
+        return entry
+    area = size[0] * size[1]
+    return min(entry, key=lambda net: abs(np.log(area / (net.image_size[0] * net.image_size[1]))))
+
+
+def trained_size(name, networks):
+    """``(H, W)`` the direct method ``name`` was made for: its (smallest) network's training size, else ``TUNED_SIZE``."""
+    if name not in networks:
+        return TUNED_SIZE
+    entry = networks[name] if isinstance(networks[name], tuple) else (networks[name],)
+    sizes = [net.image_size for net in entry if net.image_size is not None]
+    return min(sizes, key=lambda s: s[0] * s[1]) if sizes else TUNED_SIZE
+
+
 def direct_pyramids(name, networks, rgb_r, rgb_q):
     """The inputs of direct method ``name`` (``intensity``, ``handcrafted`` or a network of ``networks``) for a
     batch of pairs: ``F_r, S_r, F_q, S_q``, lists of maps ``[0]`` finest (``S`` ``None`` without saliency)."""
     if name in networks:
-        return network_outputs(networks[name], rgb_r, rgb_q)
+        return network_outputs(network_at(networks[name], rgb_r.shape[-2:]), rgb_r, rgb_q)
     pyramid = {"intensity": intensity_pyramid, "handcrafted": handcrafted_pyramid}[name]
     return pyramid(rgb_r), None, pyramid(rgb_q), None
+
+
+def cascade_pose(name, networks, rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS, T_keypoints=None,
+                 sizes=None):
+    """Direct method ``name`` through the cascade over input sizes (``tcref.cascade``), from the trained size of
+    its features up to the pair's, from the identity; with ``T_keypoints`` ``(B, 4, 4)`` also the last stage alone
+    from it, guarded, and per pair the end of lower cost per valid pixel (as :func:`keypoints_and_direct`).
+    ``sizes``: the stages' ``(H, W)``, default ``tcref.cascade.stage_sizes``'s (``[tcref.cascade.round_size(H, W)]``
+    is the plain pyramid at the pair's size, resized to multiples of 16 where it must).
+    Returns :func:`direct_pose`'s ``(T_q_r float64, failed, scores)`` and ``(B,)`` bool, True where the end kept
+    started at the keypoints' pose."""
+    sizes = cascade.stage_sizes(tuple(rgb_r.shape[-2:]), trained_size(name, networks)) if sizes is None else sizes
+    features = [lambda r, q: direct_pyramids(name, networks, r, q)] * len(sizes)
+    stages = cascade.align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, iterations=iterations)
+    iterates, level_0 = stages[-1]
+    if T_keypoints is not None:
+        guarded = cascade.align_cascade(features[-1:], rgb_r, depth_r, K_r, rgb_q, K_q, sizes[-1:],
+                                        T_init=T_keypoints.float(), iterations=iterations, guard=cost_guard)[0][0]
+        with torch.no_grad():
+            keep = mean_cost(*level_0, guarded[-1])[0] < mean_cost(*level_0, iterates[-1])[0]  # (B,) ties: identity
+        iterates = [torch.where(keep[:, None, None], T_k, T_i) for T_i, T_k in zip(iterates, guarded)]
+    else:
+        keep = torch.zeros(len(iterates[-1]), dtype=torch.bool)
+    scores = confidence.alignment_confidence(*level_0, iterates, iterations)
+    return iterates[-1].double(), torch.zeros(len(iterates[-1]), dtype=torch.bool), scores, keep
 
 
 NAMES = {"identity": "Identity", "orb_pnp": "ORB + PnP", "sift_pnp": "SIFT + PnP",

@@ -51,6 +51,8 @@ def resize_intrinsics(K, scale_x, scale_y):
     check_tensor(K, "K", (3, 3))
     K = K.clone()
     for axis, scale in ((0, scale_x), (1, scale_y)):
+        if scale == 1:  # exactly: (c + 1/2) - 1/2 may round
+            continue
         K[..., axis, axis] = K[..., axis, axis] * scale
         K[..., axis, 2] = (K[..., axis, 2] + 0.5) * scale - 0.5
     return K
@@ -122,6 +124,9 @@ def align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, T_init=None,
     check_image(rgb_r, "rgb_r", channels=3)
     check_image(rgb_q, "rgb_q", channels=3)
     check_image(depth_r, "depth_r", channels=1)
+    if depth_r.shape[-2:] != rgb_r.shape[-2:]:
+        raise ValueError(f"depth_r: expected the reference image's size {tuple(rgb_r.shape[-2:])}, "
+                         f"got {tuple(depth_r.shape[-2:])}")
     if not sizes:
         raise ValueError("sizes: expected at least one stage size (H, W)")
     per_stage = list(features) if isinstance(features, (list, tuple)) else [features] * len(sizes)

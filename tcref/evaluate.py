@@ -43,7 +43,9 @@ def load_networks(paths):
     """Trained networks by method name (``"ours"``: full loss, ``"ours_vo"``: accuracy loss alone,
     ``"warmstart"``: the phase-0 regression onto hand-made features).
 
-    The name comes from the training recipe stored in the checkpoint.
+    The name comes from the training recipe stored in the checkpoint. Two checkpoints of one kind trained at
+    different image sizes are kept together, a tuple smallest first: a batch of images is run by the one trained
+    nearest its size (``tcref.baselines.network_at``), each stage of the cascade too.
 
     Raises:
         FileNotFoundError: a path does not exist (the message says how to make it).
@@ -60,10 +62,34 @@ def load_networks(paths):
         if recipe.get("loss") not in ("full", "vo", "warmstart"):
             raise ValueError(f"{path}: the checkpoint does not record its training loss (full, vo or warmstart)")
         name = {"full": "ours", "vo": "ours_vo", "warmstart": "warmstart"}[recipe["loss"]]
-        if name in networks:
-            raise ValueError(f"{path}: a second checkpoint trained with --loss {recipe['loss']}")
+        if name in networks:  # a second network of one kind: for another size (the cascade's stages)
+            family = networks[name] if isinstance(networks[name], tuple) else (networks[name],)
+            sizes = [other.image_size for other in family]
+            if net.image_size is None or None in sizes or net.image_size in sizes:
+                raise ValueError(f"{path}: a second checkpoint trained with --loss {recipe['loss']} at the same "
+                                 f"image size (two of one kind must be for different sizes)")
+            net = tuple(sorted(family + (net,), key=lambda n: n.image_size[0] * n.image_size[1]))
         networks[name] = net
     return networks
+
+
+def size_warnings(root, networks, factor=1.5):
+    """One line for each network that would run on the images of dataset ``root`` at a size more than ``factor``
+    times (or less than ``1 / factor`` of) the size it was trained at, without the cascade."""
+    from tcref.data import load_manifest
+
+    W, H = load_manifest(root)["image_size"]
+    lines = []
+    for name, entry in networks.items():
+        net = baselines.network_at(entry, (H, W))
+        if net.image_size is None:
+            continue
+        ratio = (H * W / (net.image_size[0] * net.image_size[1])) ** 0.5
+        if not 1 / factor <= ratio <= factor:
+            lines.append(f"warning: {baselines.label(name)} was trained on {net.image_size[1]}x{net.image_size[0]} "
+                         f"images and runs here on {W}x{H}: its basin is measured in pixels; --cascade registers "
+                         f"from its own size up")
+    return lines
 
 
 def collate_frames(frames):
@@ -102,11 +128,14 @@ def schedule_key(iterations):
     return ",".join(map(str, iterations))
 
 
-def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATIONS, guard=False, starts=None):
+def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATIONS, guard=False, starts=None,
+              cascade=False):
     """Every method on a batch: ``{name: (T_q_r (B, 4, 4), failed (B,), scores, saliency_r, saliency_q)}``; with
     ``T_true`` also the ceiling, ``{name: {schedule key: T_q_r}}`` of every direct method started at the truth.
     ``guard``: the direct methods run ``align_pyramid`` with its guard; ``starts`` ``(K, 4, 4)``: from these
-    (``tcref.starts.align_from_starts``) instead of the identity (the ceiling starts at the truth alone)."""
+    (``tcref.starts.align_from_starts``) instead of the identity (the ceiling starts at the truth alone);
+    ``cascade``: the direct methods from the identity run the cascade over input sizes
+    (``tcref.baselines.cascade_pose``; the ceiling starts at the truth at the pair's size)."""
     out, ceiling, pyramids = {}, {}, {}  # pyramids: each direct method's features, once per batch
     for name in methods:
         if name not in baselines.DIRECT and name not in baselines.COMBINED:
@@ -120,12 +149,20 @@ def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATI
             keypoints = baselines.COMBINED[name][0]
             T_keypoints = (out.get(keypoints) or baselines.CLASSICAL[keypoints](r["rgb"], r["depth"], r["K"],
                                                                                   q["rgb"], q["K"]))[0]
-            out[name] = baselines.keypoints_and_direct(T_keypoints, F_r, S_r, r["depth"].float(), r["K"].float(), F_q,
-                                                       S_q, q["K"].float(), iterations) + (None, None)
+            if cascade:
+                out[name] = baselines.cascade_pose(direct, networks, r["rgb"], r["depth"].float(), r["K"].float(),
+                                                   q["rgb"], q["K"].float(), iterations, T_keypoints)[:3] + (None, None)
+            else:
+                out[name] = baselines.keypoints_and_direct(T_keypoints, F_r, S_r, r["depth"].float(), r["K"].float(),
+                                                           F_q, S_q, q["K"].float(), iterations) + (None, None)
             continue
         inputs = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
-        out[name] = baselines.direct_pose(*inputs, iterations=iterations, guard=guard, starts=starts) + (
-            (S_r, S_q) if name in networks else (None, None))
+        if cascade:
+            registered = baselines.cascade_pose(name, networks, r["rgb"], r["depth"].float(), r["K"].float(), q["rgb"],
+                                                q["K"].float(), iterations)[:3]
+        else:
+            registered = baselines.direct_pose(*inputs, iterations=iterations, guard=guard, starts=starts)
+        out[name] = registered + ((S_r, S_q) if name in networks else (None, None))
         if T_true is not None:
             ceiling[name] = {schedule_key(s): baselines.direct_pose(*inputs, iterations=s, T_init=T_true.float(),
                                                                     with_scores=False, guard=guard)[0]
@@ -165,7 +202,7 @@ def network_accuracy(net, pairs, pair_ids, batch_size=16, iterations=baselines.I
 
 
 def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=None, batch_size=16, progress=True,
-                  fallback=None, iterations=baselines.ITERATIONS, guard=False, multistart=False):
+                  fallback=None, iterations=baselines.ITERATIONS, guard=False, multistart=False, cascade=False):
     """Relocalize the test pairs (and register the test triplets) of ``root`` with every method.
 
     Args:
@@ -187,6 +224,9 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         multistart: start the direct methods from the poses of ``tcref.starts.START_GRID`` and keep each
             pair's end of lowest cost per valid pixel (``tcref.starts.align_from_starts``), a deviation from
             the paper; the ceiling still starts at the truth alone.
+        cascade: the direct methods and the combinations run the cascade over input sizes
+            (``tcref.baselines.cascade_pose``, ``tcref.cascade``) from the size their features were made for up to
+            the dataset's, a deviation from the paper; not with ``guard`` or ``multistart``.
 
     Returns:
         the ``results.json`` dict (module docstring).
@@ -215,6 +255,8 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     bar = tqdm(total=len(pair_ids) + len(triplet_ids), unit=" frame sets", disable=not progress,
                desc=f"relocalizing {len(pair_ids)} pairs, then {len(triplet_ids)} triplets")
 
+    if cascade and (guard or multistart):
+        raise ValueError("--cascade: not with --guard or --multistart (the cascade's stages run the plain pyramid)")
     fallback = fallback or {}
     starts = START_GRID if multistart else None
     for m, (score, _) in fallback.items():
@@ -230,7 +272,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         keys = [tuple(frame_keys(pairs.pairs[i])) for i in batch]  # (key r, key q)
         for key, error in zip(("t_m", "r_deg"), pose_errors(torch.eye(4, dtype=torch.float64).expand_as(T_true), T_true)):
             start_errors[key] += error.tolist()
-        registered, from_truth = _register(methods, networks, r, q, T_true, iterations, guard, starts)
+        registered, from_truth = _register(methods, networks, r, q, T_true, iterations, guard, starts, cascade)
         for name, (T, failed, scores, S_r, S_q) in registered.items():
             done[name].update(zip(keys, T))
             t, rot = pose_errors(T, T_true)
@@ -266,7 +308,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         if wanted:
             r, q = collate_frames([f[0] for f in wanted.values()]), collate_frames([f[1] for f in wanted.values()])
             for name, (T, _, _, _, _) in _register(methods, networks, r, q, iterations=iterations, guard=guard,
-                                                   starts=starts)[0].items():
+                                                   starts=starts, cascade=cascade)[0].items():
                 done[name].update(zip(wanted, T))
         T_r0_r1 = torch.stack([torch.as_tensor(item["T_r0_r1"], dtype=torch.float64) for item in items])
         T_q_r0 = torch.stack([torch.as_tensor(item["T_q_r0"], dtype=torch.float64) for item in items])
@@ -290,6 +332,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     results["iterations"] = list(iterations)
     results["guard"] = guard
     results["starts"] = len(starts) if multistart else 1
+    results["cascade"] = cascade
     results["fallback"] = {f"{m}+fallback": {"score": score, "threshold": threshold}
                            for m, (score, threshold) in fallback.items()}
     return {"test_pairs": len(pairs), "test_triplets": len(triplets), **results}

@@ -2,6 +2,7 @@
 then :func:`tcref.evaluate.run_benchmark`, the table printed and ``results.json`` and the plots written
 (:func:`tcref.report.write_outputs`). It imports torch only in :func:`main`, so that ``--help`` answers at once."""
 
+import sys
 from pathlib import Path
 
 from tcref.files import check_output
@@ -36,6 +37,11 @@ def configure_parser(parser):
                         help="start the direct methods from the 9 poses of tcref.starts.START_GRID (the identity "
                              "and offsets across and along the road) and keep the end of lowest cost per valid "
                              "pixel; with --guard, as measured")
+    parser.add_argument("--cascade", action="store_true",
+                        help="run the direct methods through the cascade over input sizes: the pair resized to "
+                             "the size their network was trained at, then twice that, up to the data's size, each "
+                             "stage from the pose of the one before (tcref.cascade); give two checkpoints of one "
+                             "kind trained at different sizes to use each at the stages nearest its size")
     parser.add_argument("--fallback", nargs="+", default=[], metavar="METHOD:SCORE:THRESHOLD",
                         help="also report METHOD answering the identity where its confidence SCORE (cost, valid, "
                              "levels; inliers for PnP) is below THRESHOLD, e.g. ours:cost:-0.05")
@@ -88,11 +94,14 @@ def main(args):
         raise FileNotFoundError(f"{Path(args.data) / 'manifest.json'}: no dataset there; make one with "
                                 f"python -m tcref make-data --out {args.data}")
     networks = evaluate.load_networks(args.checkpoint)
+    if not args.cascade:
+        for warning in evaluate.size_warnings(args.data, networks):
+            print(warning, file=sys.stderr)
     methods = args.methods.split(",") if args.methods else None
     print(floats.describe())
     results = evaluate.run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets, args.batch_size,
                                      progress=not args.quiet, fallback=fallback, iterations=iterations,
-                                     guard=args.guard, multistart=args.multistart)
+                                     guard=args.guard, multistart=args.multistart, cascade=args.cascade)
     print(report.format_table(results))
     if results["ceiling"]:
         print(report.format_ceiling(results))

@@ -3,7 +3,8 @@ r"""Register a user's own RGB-D pair: images as a user has them, any size, the b
 ``tcref.register(rgb_r, depth_r, K_r, rgb_q, K_q=None)`` takes numpy arrays — RGB ``(H, W, 3)`` uint8,
 depth ``(H, W)`` metres (0, NaN and inf invalid), ``K`` ``(3, 3)`` — and returns a :class:`Registration`
 with ``T_q_r`` ``(4, 4)`` (``tcref.se3`` conventions: it maps reference-camera points into the query
-camera) and the confidence. ``python -m tcref register`` (``tcref.register_cli``) does the same from
+camera) and the confidence (``tcref.register`` is this module's :func:`register`). ``python -m tcref
+register`` (``tcref.register_cli``) does the same from
 image files and draws the warp before and after.
 
 The default method is the best of those measured on the validation towns and the real pairs
@@ -25,12 +26,10 @@ import numpy as np
 import torch
 
 from tcref import baselines, cascade
-from tcref.confidence import alignment_confidence
 from tcref.files import bundled_root
-from tcref.guard import cost_guard, mean_cost
 
 METHODS = ("sift_ours", "ours", "sift_pnp")  # register's methods, the default first
-NETWORKS = ("models/ours.pt", "models/scale2/ours_320x192_long.pt")  # in the bundled data_small/: 160x96, 320x192
+NETWORKS = ("models/ours.pt",)  # in the bundled data_small/: the 160x96 Ours (see load_networks)
 
 
 class Registration(NamedTuple):
@@ -44,26 +43,22 @@ class Registration(NamedTuple):
 
 
 def load_networks(paths=None):
-    """The networks of the cascade, by the size they were trained at: ``[(net, (H, W))]``, smallest first
-    (default: the bundled 160×96 Ours and 320×192 network, ``NETWORKS``, found from any folder)."""
+    """The networks of the cascade, a tuple smallest first, each with the ``image_size`` it was trained at
+    (default ``NETWORKS``, the bundled 160×96 Ours, found from any folder: with the 320×192 network beside it for
+    the stages near 320×192, the cascade relocalized fewer pairs, ``data_small/models/FINDINGS.md``). At each
+    stage the cascade uses the one trained nearest the stage's size (``tcref.baselines.network_at``)."""
     from tcref.net import FeatureSaliencyNet
 
     paths = [bundled_root() / path for path in NETWORKS] if paths is None else list(paths)
+    if not paths:
+        raise ValueError("--checkpoint: expected at least one checkpoint")
     networks = []
     for path in paths:
         net = FeatureSaliencyNet.load(path)
         if net.image_size is None:
             raise ValueError(f"{path}: the checkpoint does not record the image size it was trained at")
-        networks.append((net, net.image_size))
-    if not networks:
-        raise ValueError("networks: expected at least one checkpoint")
-    return sorted(networks, key=lambda item: item[1][0] * item[1][1])
-
-
-def nearest_network(networks, size):
-    """The network of ``[(net, (H, W))]`` trained nearest ``size`` ``(H, W)`` (by the ratio of the areas)."""
-    area = size[0] * size[1]
-    return min(networks, key=lambda item: abs(np.log(area / (item[1][0] * item[1][1]))))[0]
+        networks.append(net)
+    return tuple(sorted(networks, key=lambda net: net.image_size[0] * net.image_size[1]))
 
 
 def _as_tensors(rgb_r, depth_r, K_r, rgb_q, K_q):
@@ -100,34 +95,25 @@ def _as_tensors(rgb_r, depth_r, K_r, rgb_q, K_q):
 
 
 @torch.no_grad()
-def register_tensors(rgb_r, depth_r, K_r, rgb_q, K_q, networks, method="sift_ours", sizes=None):
+def register_tensors(rgb_r, depth_r, K_r, rgb_q, K_q, networks, method="sift_ours"):
     """:func:`register` on one pair of tcref tensors (``(1, 3, H, W)`` in [0, 1], ``(1, 1, H, W)`` metres,
-    ``(1, 3, 3)``): ``(T_q_r (4, 4) float64 tensor, cost, valid, inliers, start, sizes)``.
-
-    ``networks``: ``[(net, (H, W))]`` of :func:`load_networks`; ``sizes``: the cascade's stage sizes (default
-    ``tcref.cascade.stage_sizes`` from the smallest network's size)."""
+    ``(1, 3, 3)``) with the networks of :func:`load_networks`: ``(T_q_r (4, 4) float64 tensor, cost, valid,
+    inliers, start, sizes)``."""
     if method not in METHODS:
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
-    size = tuple(rgb_r.shape[-2:])
-    sizes = cascade.stage_sizes(size, networks[0][1]) if sizes is None else list(sizes)
     T_keypoints, inliers = None, 0
     if method in ("sift_ours", "sift_pnp"):
         T_keypoints, inliers = baselines.pnp_pose(rgb_r[0], depth_r[0], K_r[0], rgb_q[0], K_q[0], detector="sift")
         if method == "sift_pnp":
             T = torch.eye(4, dtype=torch.float64) if T_keypoints is None else torch.from_numpy(T_keypoints)
-            return T, float("nan"), float("nan"), inliers, "keypoints", [size]
-    features = [lambda r, q, net=nearest_network(networks, s): baselines.network_outputs(net, r, q) for s in sizes]
-    stages = cascade.align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes)
-    iterates, level_0 = stages[-1]
-    ends = {"identity": iterates}
-    if T_keypoints is not None:
-        start = torch.from_numpy(T_keypoints)[None].float()
-        ends["keypoints"] = cascade.align_cascade(features[-1:], rgb_r, depth_r, K_r, rgb_q, K_q, sizes[-1:],
-                                                  T_init=start, guard=cost_guard)[0][0]
-    costs = {name: mean_cost(*level_0, run[-1])[0].item() for name, run in ends.items()}
-    kept = min(costs, key=lambda name: (costs[name], name != "identity"))  # ties keep the cascade's
-    scores = alignment_confidence(*level_0, ends[kept], cascade.STAGE_ITERATIONS)
-    return (ends[kept][-1][0].double(), costs[kept], scores["valid"].item(), inliers, kept, sizes)
+            return T, float("nan"), float("nan"), inliers, "keypoints", [tuple(rgb_r.shape[-2:])]
+    start = None if T_keypoints is None else torch.from_numpy(T_keypoints)[None]
+    family = {"ours": tuple(networks)}
+    T, _, scores, from_keypoints = baselines.cascade_pose("ours", family, rgb_r, depth_r, K_r, rgb_q, K_q,
+                                                          T_keypoints=start)
+    sizes = cascade.stage_sizes(tuple(rgb_r.shape[-2:]), baselines.trained_size("ours", family))
+    return (T[0], -scores["cost"].item(), scores["valid"].item(), inliers,
+            "keypoints" if from_keypoints.item() else "identity", sizes)
 
 
 def register(rgb_r, depth_r, K_r, rgb_q, K_q=None, method="sift_ours", networks=None):
@@ -138,7 +124,7 @@ def register(rgb_r, depth_r, K_r, rgb_q, K_q=None, method="sift_ours", networks=
         K_r: ``(3, 3)`` its pinhole intrinsics (pixels, centres at integers).
         rgb_q: ``(H_q, W_q, 3)`` uint8 query RGB, any size. K_q: ``(3, 3)``; ``None`` for ``K_r`` (same camera).
         method: ``"sift_ours"`` (default), ``"ours"`` or ``"sift_pnp"`` (module docstring).
-        networks: ``[(net, (H, W))]`` of :func:`load_networks`, ``None`` for the bundled ones.
+        networks: :func:`load_networks`'s tuple, ``None`` for the bundled ones.
 
     Returns:
         :class:`Registration`: ``.T_q_r`` ``(4, 4)`` float64 numpy, ``.cost`` (lower = a better match: on the
@@ -153,3 +139,24 @@ def register(rgb_r, depth_r, K_r, rgb_q, K_q=None, method="sift_ours", networks=
     networks = load_networks() if networks is None and method != "sift_pnp" else networks
     T, cost, valid, inliers, start, sizes = register_tensors(*tensors, networks, method)
     return Registration(T.numpy(), cost, valid, int(inliers), start, sizes, method)
+
+
+@torch.no_grad()
+def warped_query(rgb_r, depth_r, K_r, rgb_q, K_q, T_q_r):
+    """The query image warped into the reference at ``T_q_r`` (``tcref.warp``), for a person to look at.
+
+    Args:
+        numpy arrays as :func:`register`'s, and ``T_q_r`` ``(4, 4)``.
+
+    Returns:
+        warped: ``(H, W, 3)`` float in [0, 1], NaN where the reference pixel has no depth or lands outside the
+        query. residual: ``(H, W)`` the mean absolute RGB difference to the reference, NaN there too.
+    """
+    from tcref import warp
+
+    r, D, K_r_t, q, K_q_t = _as_tensors(rgb_r, depth_r, K_r, rgb_q, K_q)
+    T = torch.as_tensor(np.asarray(T_q_r), dtype=torch.float32)[None]
+    uv, valid = warp.warp_coords(D, K_r_t, K_q_t, T, query_size=q.shape[-2:])
+    warped = torch.where(valid, warp.sample(q, uv), torch.nan)[0]  # (3, H, W)
+    residual = (warped - r[0]).abs().mean(0)  # (H, W), NaN where invalid
+    return warped.permute(1, 2, 0).numpy(), residual.numpy()
