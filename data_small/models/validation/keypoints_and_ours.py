@@ -7,7 +7,7 @@ beside the identity; the variants differ in the guard (tcref.guard) of each run 
 - lower cost of both:   both runs, the end of lower level-0 cost per valid pixel kept (tcref.starts.align_from_starts)
 - oracle:               of both runs, the end nearer the truth (a bound, not a method)
 - from level 2 / 1:     PnP's start (and, for the lower cost, both starts) with no iterations on the coarsest
-                        level, or on the two coarsest (iterations 0,12,8,4 or 0,0,8,4; added for #31)
+                        level, or on the two coarsest (iterations 0,12,8,4 or 0,0,8,4)
 
 Within 0.25 m, all pairs / night pairs. Run from the repository root:
 python data_small/models/validation/keypoints_and_ours.py TOWN CHECKPOINT"""

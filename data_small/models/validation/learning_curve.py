@@ -7,7 +7,7 @@ validation pairs, the ceiling included), reduced to what notebook 07 plots:
     python data_small/models/validation/learning_curve.py OUT.json TRIPLETS:FILE.json ...
     python data_small/models/validation/learning_curve.py OUT.json --extend TRIPLETS:FILE.json ...
 
-(``--extend``: keep the points already in ``OUT.json`` and add these; how part 5 was added.)
+(``--extend``: keep the points already in ``OUT.json`` and add these.)
 
 ``TRIPLETS`` is how many training triplets the checkpoints evaluated in ``FILE.json`` had
 seen in all (every part of their chain). The evaluations themselves are not bundled (the

@@ -1,5 +1,5 @@
 """Gauss-Newton iterations per level, and a 5th level, for a network at a larger image size, chosen on a
-validation town (#31). Each SCHEDULE is a comma-separated list of iterations per level, coarsest first, as
+validation town. Each SCHEDULE is a comma-separated list of iterations per level, coarsest first, as
 ``evaluate --iterations``; a schedule of more counts than the network has levels adds coarser levels without
 training, each the next finer level's features and saliency halved by 2x2 block averages (the rule of
 ``tcref.align.image_pyramid``). Every schedule runs plain and, with ``--guard``, guarded (``tcref.guard``), from the
