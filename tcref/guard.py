@@ -22,7 +22,7 @@ at the next finer level,
 
 with :math:`T` the pose the level started from; elsewhere the level stays at :math:`T`. It
 matters where the start is good (a prior, several starts); from the identity it changes little.
-Its measurements are in ``data_small/models/README.md``.
+Its measurements are in ``data_small/models/FINDINGS.md``.
 """
 
 import torch

@@ -3,7 +3,7 @@ r"""Several starts: the registration pyramid from several poses, keeping per pai
 A deviation from the paper, which starts every registration at the identity. The plain
 pyramid's coarse levels can pull even a start near the truth away; with the guard
 (``tcref.guard.cost_guard``) such a start is kept, so starts spread over the likely poses
-find more pairs (``data_small/models/README.md``, "Several starts"). :func:`align_from_starts`
+find more pairs (``data_small/models/FINDINGS.md``, "The guard and several starts"). :func:`align_from_starts`
 runs the pyramid from each start and keeps, per pair, the end of lowest cost per valid pixel
 at level 0,
 

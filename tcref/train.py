@@ -23,7 +23,7 @@ start's regression onto hand-made features (``warmstart``, ``tcref.warmstart``, 
 - ``--coarse-saliency-lr K`` steps the saliency heads of the two coarsest levels at K times
   the learning rate (default 1, the paper's; :func:`parameter_groups`). A deviation: the
   paper reports that the coarse saliency learns to down-weight cars and people, and on our
-  short schedule it did so only at K = 100 (``data_small/models/README.md``).
+  short schedule it did so only at K = 100 (``data_small/models/FINDINGS.md``).
 
 **Recipes.** Each checkpoint records its run's settings and the chain of runs its weights
 came from (``tcref.train_recipe``); ``--recipe CHECKPOINT`` reruns that chain.
@@ -217,7 +217,7 @@ def train_run(args, device, rank, world, dataset):
                               f"--resume continues the run")
     if loss == "full" and not (args.init or args.resume) and rank == 0:
         print("warning: the full loss from random weights diverges; start from the warm start, "
-              "--init data_small/models/warmstart.pt (data_small/models/README.md, 'Training')", file=sys.stderr)
+              "--init data_small/models/warmstart.pt (data_small/models/README.md, 'How they were made')", file=sys.stderr)
 
     torch.manual_seed(seed)
     net = FeatureSaliencyNet(widths).to(device)

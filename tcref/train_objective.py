@@ -21,7 +21,7 @@ Jacobian. ``unit`` computes each triplet's gradient at the network's outputs (ev
 features and saliency of its images), divides it by its norm and only then back-propagates
 through the network, so that every triplet of a step has one vote. The default, ``loss``, is
 the paper's gradient of the mean loss. On the validation town (all 240 pairs;
-``data_small/models/README.md``), 100 steps from Ours' part 1 (22.9% within 0.25 m) gave
+``data_small/models/FINDINGS.md``), 100 steps from Ours' part 1 (22.9% within 0.25 m) gave
 27.1% with ``unit`` against 22.9% with ``loss`` at lr 1e-4 and :math:`\lambda = 10`, and
 25.4% against 25.0% after the paper's drop: the bundled Ours and Ours (VO) use ``unit`` in
 part 2.

@@ -65,7 +65,7 @@ def test_part_paths():
     assert part_paths("out/mine.pt", 3) == [Path("out/mine_part1.pt"), Path("out/mine_part2.pt"), Path("out/mine.pt")]
 
 
-BUNDLED_CHAINS = {  # the commands of data_small/models/README.md, "Training":
+BUNDLED_CHAINS = {  # data_small/models/README.md, "How they were made":
     # (loss, steps, seed, micro_batch, epoch_triplets, triplet_weight, lr, lam, coarse_saliency_lr)
     "warmstart.pt": [("warmstart", 169, 0, 2, 0, "loss", (1e-3,), None, 1.0),
                      ("warmstart", 165, 0, 2, 0, "loss", (1e-3,), None, 1.0)],
