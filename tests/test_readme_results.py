@@ -15,8 +15,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "data_small" / "models"
 PAPER, EIGHT_TIMES = [16, 12, 8, 4], [128, 96, 64, 32]
-LABELS = {"Identity": "identity", "SIFT + PnP": "sift_pnp", "Ours (VO)": "ours_vo", "Ours": "ours",
-          "SIFT + Ours": "sift_ours"}  # a row's label (up to its first comma or parenthesis) -> method
+LABELS = {"Identity": "identity", "ORB + PnP": "orb_pnp", "SIFT + PnP": "sift_pnp", "Raw intensity": "intensity",
+          "Hand-made": "handcrafted", "Warm start": "warmstart", "Ours (VO)": "ours_vo", "Ours": "ours",
+          "Ours + fallback": "ours+fallback", "SIFT + Ours": "sift_ours"}  # a row's label (to a comma or " (") -> method
 
 
 @cache
@@ -57,7 +58,7 @@ def test_the_front_page_table_at_160x96_is_the_bundled_results():
     rows = table(text, "| 160×96, within 0.25 m |")
     test, validation = results("results/results.json"), results("validation/results.json")
     assert test["iterations"] == PAPER and validation["iterations"] == PAPER
-    assert {method(row[0]) for row in rows} == set(LABELS.values())
+    assert [method(row[0]) for row in rows] == ["identity", "sift_pnp", "ours_vo", "ours", "sift_ours"]
     for label, test_cell, night_cell, validation_cell, auc_cell in rows:
         m = method(label)
         check_rate(percents(test_cell)[0], test["methods"][m]["success@0.25"], f"{m}, test")
@@ -67,6 +68,19 @@ def test_the_front_page_table_at_160x96_is_the_bundled_results():
     assert "test, night (68)" in text and test["night"]["ours"]["n"] == 68
     lead = float(re.search(r"Ours leads SIFT \+ PnP by ([\d.]+) points", text).group(1))
     assert abs(lead - 100 * (test["methods"]["ours"]["success@0.25"] - test["methods"]["sift_pnp"]["success@0.25"])) <= 0.1
+
+
+def test_the_findings_table_at_160x96_is_the_bundled_results():
+    rows = table((MODELS / "FINDINGS.md").read_text(), "| method | validation | validation, night | test pairs |")
+    assert [method(row[0]) for row in rows] == list(LABELS.values())
+    files = (("validation/results.json", "methods"), ("validation/results.json", "night"),
+             ("results/results.json", "methods"), ("results/results.json", "night"))
+    for label, *cells in rows:
+        m = method(label)
+        for cell, (name, part) in zip(cells, files):
+            rate, auc = re.fullmatch(r"\**([\d.]+)%\** \(([\d.]+)\)", cell).groups()
+            check_rate(float(rate), results(name)[part][m]["success@0.25"], f"{m}, {name} {part}")
+            assert abs(float(auc) - results(name)[part][m]["auc@1m"]) <= 0.0005 + 1e-9, f"{m}, {name} {part}: AUC {auc}"
 
 
 # (method, the network cell, the iterations cell) -> the file of the front page's 320×192 row
