@@ -299,11 +299,10 @@ def cascade_pose(name, networks, rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITE
     started at the keypoints' pose."""
     sizes = cascade.stage_sizes(tuple(rgb_r.shape[-2:]), trained_size(name, networks)) if sizes is None else sizes
     features = [lambda r, q: direct_pyramids(name, networks, r, q)] * len(sizes)
-    stages = cascade.align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, iterations=iterations)
-    iterates, level_0 = stages[-1]
-    if T_keypoints is not None:
-        guarded = cascade.align_cascade(features[-1:], rgb_r, depth_r, K_r, rgb_q, K_q, sizes[-1:],
-                                        T_init=T_keypoints.float(), iterations=iterations, guard=cost_guard)[0][0]
+    iterates, inputs = cascade.align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, iterations=iterations)[-1]
+    level_0 = cascade.level_0(inputs)
+    if T_keypoints is not None:  # the last stage's features again, from the keypoints' pose
+        guarded = align.align_pyramid(*inputs, T_init=T_keypoints.float(), iterations=iterations, guard=cost_guard)
         with torch.no_grad():
             keep = mean_cost(*level_0, guarded[-1])[0] < mean_cost(*level_0, iterates[-1])[0]  # (B,) ties: identity
         iterates = [torch.where(keep[:, None, None], T_k, T_i) for T_i, T_k in zip(iterates, guarded)]

@@ -14,6 +14,7 @@ MEASUREMENTS = {  # name -> its function in tcref.bench, (args) -> JSON-serialis
     "registration_backward": "measure_registration_backward",
     "guard_and_starts": "measure_guard_and_starts",
     "iterations": "measure_iterations",
+    "register": "measure_register",
     "training": "measure_training",
 }
 

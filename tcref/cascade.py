@@ -118,8 +118,8 @@ def align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, T_init=None,
         guard: ``align_pyramid``'s guard, at every stage.
 
     Returns:
-        list of one ``(iterates, inputs)`` per stage: ``align_pyramid``'s iterates and the stage's level-0
-        ``(F_r, S_r, D_r, K_r, F_q, S_q, K_q)`` (for ``tcref.guard.mean_cost`` and ``tcref.confidence``).
+        list of one ``(iterates, inputs)`` per stage: ``align_pyramid``'s iterates and its inputs
+        ``(F_r, S_r, D_r, K_r, F_q, S_q, K_q)`` at the stage (:func:`level_0` gives those of its finest level).
     """
     check_image(rgb_r, "rgb_r", channels=3)
     check_image(rgb_q, "rgb_q", channels=3)
@@ -142,10 +142,15 @@ def align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, T_init=None,
         K_r_s = resize_intrinsics(K_r, sx, sy)
         K_q_s = resize_intrinsics(K_q, query_size[1] / W_q, query_size[0] / H_q)
         F_r, S_r, F_q, S_q = stage_features(r, q)
-        iterates = align.align_pyramid(F_r, S_r, D.float(), K_r_s.float(), F_q, S_q, K_q_s.float(), T_init=T,
-                                       iterations=iterations, guard=guard)
-        level_0 = (F_r[0], None if S_r is None else S_r[0], D.float(), K_r_s.float(), F_q[0],
-                   None if S_q is None else S_q[0], K_q_s.float())
-        stages.append((iterates, level_0))
+        inputs = (F_r, S_r, D.float(), K_r_s.float(), F_q, S_q, K_q_s.float())
+        iterates = align.align_pyramid(*inputs, T_init=T, iterations=iterations, guard=guard)
+        stages.append((iterates, inputs))
         T = iterates[-1]
     return stages
+
+
+def level_0(inputs):
+    """The finest level's ``(F_r, S_r, D_r, K_r, F_q, S_q, K_q)`` of ``align_pyramid``'s inputs (saliency ``None``
+    stays ``None``): what ``tcref.guard.mean_cost`` and ``tcref.confidence`` take."""
+    F_r, S_r, D_r, K_r, F_q, S_q, K_q = inputs
+    return F_r[0], None if S_r is None else S_r[0], D_r, K_r, F_q[0], None if S_q is None else S_q[0], K_q

@@ -109,21 +109,21 @@ def write_figure(path, rgb_r, depth_r, K_r, rgb_q, K_q, T_q_r, title):
     after, residual_after = warped_query(rgb_r, depth_r, K_r, rgb_q, K_q, T_q_r)
     top = max(np.nanpercentile(residual_before, 99), 1e-3)
     figure, axes = plt.subplots(2, 3, figsize=(13, 6.4), constrained_layout=True)
-    grey = plt.get_cmap("magma").copy()
-    grey.set_bad("#3a7bd5")  # invalid: no depth, or the point lands outside the query
+    residual_colours = plt.get_cmap("magma").with_extremes(bad="#3a7bd5")  # invalid: blue
     panels = [(rgb_r / 255, "reference"), (before, "query warped into the reference, identity (before)"),
               (after, "query warped into the reference, answer (after)"),
               (rgb_q / 255, "query"), (residual_before, "residual |reference − warped|, before"),
               (residual_after, "residual |reference − warped|, after")]
     for axis, (image, name) in zip(axes.flat, panels):
         if image.ndim == 2:
-            shown = axis.imshow(image, cmap=grey, vmin=0, vmax=top)
+            shown = axis.imshow(image, cmap=residual_colours, vmin=0, vmax=top)
             figure.colorbar(shown, ax=axis, shrink=0.8, label="mean |RGB difference| (0-1)")
         else:
             axis.imshow(np.where(np.isnan(image), 0.23, image))
         axis.set_title(name, fontsize=9)
         axis.axis("off")
-    figure.suptitle(title + "\nblue / black: no depth, or outside the query", fontsize=10)
+    figure.suptitle(title + "\ninvalid pixels (no depth, or outside the query): dark grey in the images, blue in "
+                    "the residuals", fontsize=10)
     figure.savefig(path, dpi=100)
     plt.close(figure)
 
