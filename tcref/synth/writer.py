@@ -294,20 +294,37 @@ def _triplet_statistics(triplets, poses, conditions):
             "across_conditions": round(float(across), 3)}
 
 
-def _write_index(folder, seed, size, scale, traversals, poses, errors):
-    """Poses, intrinsics, triplets, pairs, manifest.json and README.md; returns the manifest."""
-    K = rig.intrinsics(scale)
-    for t in traversals:
-        rows = [" ".join(f"{v:.12g}" for v in T.ravel()) for T in poses[t.name]]
-        (folder / t.name / "poses.txt").write_text("".join(r + "\n" for r in rows))
-        (folder / t.name / "intrinsics.txt").write_text("".join(" ".join(f"{v:.12g}" for v in row) + "\n" for row in K))
-    conditions = {t.name: t.condition for t in traversals}
-    statistics = {"frames": sum(len(p) for p in poses.values())}
+def write_poses_and_intrinsics(folder, T_w_c, K):
+    """A sequence's ``poses.txt`` (one row-major T_w_c (4, 4) per line) and ``intrinsics.txt`` (K, 3 lines)."""
+    rows = [" ".join(f"{v:.12g}" for v in T.ravel()) for T in T_w_c]
+    (folder / "poses.txt").write_text("".join(r + "\n" for r in rows))
+    (folder / "intrinsics.txt").write_text("".join(" ".join(f"{v:.12g}" for v in row) + "\n" for row in K))
+
+
+def sampler_rng(seed, split):
+    """The random generator that draws a split's triplets (:func:`tcref.synth.pairs.sample_triplets`)."""
+    return np.random.default_rng([town_seed(seed, split), 3])
+
+
+def write_triplets_and_pairs(folder, seed, splits, poses, conditions, per_frame, sampling=None):
+    """Draw each split's triplets from the poses and write ``train_triplets.txt``, ``test_triplets.txt``
+    and ``test_pairs.txt`` (the distinct (r0, q) of the test triplets) into ``folder``.
+
+    Args:
+        seed: the dataset's seed (:func:`sampler_rng`).
+        splits: {"train": [sequence names], "test": [...]}.
+        poses: {sequence name: (F, 4, 4) T_w_c}; conditions: {sequence name: condition}.
+        per_frame: {split: triplets drawn per r0}.
+        sampling: keyword arguments of :func:`tcref.synth.pairs.sample_triplets` (limits, times).
+
+    Returns:
+        the statistics {"train_triplets", "test_triplets", "test_pairs"} of the manifest.
+    """
+    statistics = {}
     for split in ("train", "test"):
-        members = [t for t in traversals if t.split == split]
-        rng = np.random.default_rng([town_seed(seed, split), 3])
-        triplets = pairs.sample_triplets({t.name: poses[t.name] for t in members}, rng,
-                                         members[0].plan.triplets_per_frame) if members else []
+        members = splits[split]
+        triplets = pairs.sample_triplets({name: poses[name] for name in members}, sampler_rng(seed, split),
+                                         per_frame[split], **(sampling or {})) if members else []
         (folder / f"{split}_triplets.txt").write_text(
             "# sequence r0 r1 sequence_q q   (frame indices; T_q_r0 from poses.txt is ground truth)\n"
             + "".join(" ".join(str(v) for v in row) + "\n" for row in triplets))
@@ -316,6 +333,19 @@ def _write_index(folder, seed, size, scale, traversals, poses, errors):
     (folder / "test_pairs.txt").write_text("# sequence_r r sequence_q q   (frame indices)\n"
                                            + "".join(" ".join(str(v) for v in row) + "\n" for row in test_pairs))
     statistics["test_pairs"] = {"count": len(test_pairs)}
+    return statistics
+
+
+def _write_index(folder, seed, size, scale, traversals, poses, errors):
+    """Poses, intrinsics, triplets, pairs, manifest.json and README.md; returns the manifest."""
+    K = rig.intrinsics(scale)
+    for t in traversals:
+        write_poses_and_intrinsics(folder / t.name, poses[t.name], K)
+    statistics = {"frames": sum(len(p) for p in poses.values())}
+    splits = {split: [t.name for t in traversals if t.split == split] for split in ("train", "test")}
+    per_frame = {split: spec.triplets_per_frame for split, spec in SIZES[size].items()}
+    statistics.update(write_triplets_and_pairs(folder, seed, splits, poses, {t.name: t.condition for t in traversals},
+                                               per_frame))
     statistics["sgm_depth"] = {"all": _depth_statistics(sum(errors.values())),
                                **{c: _depth_statistics(errors[c]) for c in CONDITIONS if c in errors}}
     manifest = {
