@@ -295,45 +295,48 @@ def import_sequences(train, test, out, K, depth_scale=DEPTH_SCALE, tolerance=TOL
     return manifest
 
 
-def export_dataset(root, out, depth_scale=DEPTH_SCALE):
-    """Write every traversal of the tcref dataset ``root`` as a TUM sequence ``out/<name>/``.
+def export_dataset(root, out, depth_scale=DEPTH_SCALE, split=None):
+    """Write every traversal of the tcref dataset ``root`` (of ``split`` only, if given) as a TUM sequence
+    ``out/<name>/``: the colour PNGs copied, the depth (``depth/``, the sensor's) at ``depth_scale`` units per m.
 
     Returns:
-        dict: ``K`` (3, 3), ``frames``, ``dropped_depth`` (the share of valid depths beyond 65535 / depth_scale m).
+        dict: ``K`` (3, 3) of the first traversal, ``frames``, ``dropped_depth`` (the share of valid
+        depths beyond 65535 / depth_scale m, stored as 0).
     """
     from tcref import data  # torch, which the import does not need
 
-    frames = data.TripletDataset(root, "test")  # its frame(name, k) reads each sequence's poses once
-    manifest = frames.manifest
+    manifest = data.load_manifest(root)
+    sequences = [s for s in manifest["sequences"] if split in (None, s["split"])]
+    if not sequences:
+        raise ValueError(f"--split: expected a split of {Path(root) / 'manifest.json'}, got {split!r}")
+    K = data.load_frame(root, sequences[0]["name"], 0).K.double().numpy()
     tmp = _start(out, depth_scale)
     valid = dropped = 0
     try:
-        for sequence in manifest["sequences"]:
+        for sequence in sequences:
             name, folder = sequence["name"], tmp / sequence["name"]
             lists = {"rgb": [], "depth": [], "groundtruth": []}
             for kind in ("rgb", "depth"):
                 (folder / kind).mkdir(parents=True)
-            for k in range(sequence["frames"]):
-                frame = frames.frame(name, k)
+            for k, T_w_c in enumerate(data.load_poses(root, name).numpy()):
                 t_rgb, t_depth = f"{k * EXPORT_PERIOD:.6f}", f"{k * EXPORT_PERIOD + EXPORT_DEPTH_DELAY:.6f}"
                 shutil.copyfile(Path(root) / name / "rgb" / f"{k:06d}.png", folder / "rgb" / f"{t_rgb}.png")
-                units = np.round(frame.depth[0].double().numpy() * depth_scale)
+                stored = _read_image(Path(root) / name / "depth" / f"{k:06d}.png", 1, np.uint16, "a 16-bit depth PNG")
+                units = np.round(stored * (manifest["depth_scale"] * depth_scale))
                 valid, dropped = valid + np.count_nonzero(units), dropped + np.count_nonzero(units > 65535)
                 cv2.imwrite(str(folder / "depth" / f"{t_depth}.png"), np.where(units > 65535, 0, units).astype(np.uint16))
-                T_w_c = frame.T_w_c.numpy()
                 pose = np.concatenate([T_w_c[:3, 3], matrix_to_quaternion(T_w_c[:3, :3])])
                 lists["rgb"].append(f"{t_rgb} rgb/{t_rgb}.png")
                 lists["depth"].append(f"{t_depth} depth/{t_depth}.png")
                 lists["groundtruth"].append(t_rgb + "".join(f" {v:.9f}" for v in pose))
             for kind, lines in lists.items():
-                header = "timestamp tx ty tz qx qy qz qw" if kind == "groundtruth" else f"timestamp filename"
+                header = "timestamp tx ty tz qx qy qz qw" if kind == "groundtruth" else "timestamp filename"
                 (folder / f"{kind}.txt").write_text(f"# {kind} of tcref's {name}\n# {header}\n" + "\n".join(lines) + "\n")
         _move(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
-    return {"K": frame.K.double().numpy(), "frames": sum(s["frames"] for s in manifest["sequences"]),
-            "dropped_depth": dropped / max(valid, 1)}
+    return {"K": K, "frames": sum(s["frames"] for s in sequences), "dropped_depth": dropped / max(valid, 1)}
 
 
 def configure_parser(parser):
@@ -363,13 +366,14 @@ def configure_parser(parser):
     write.add_argument("data", help="the tcref dataset folder (manifest.json inside), e.g. data_small")
     write.add_argument("--out", required=True, help="the folder to write (must not exist or be empty)")
     write.add_argument("--depth-scale", type=float, default=DEPTH_SCALE, help="depth PNG units per metre (default 5000)")
+    write.add_argument("--split", choices=("train", "test"), help="the traversals of this split only (default: all)")
 
 
 def main(args):
     """Run ``tum import`` or ``tum export``; returns the exit status."""
     start = time.perf_counter()
     if args.tum_command == "export":
-        done = export_dataset(args.data, args.out, args.depth_scale)
+        done = export_dataset(args.data, args.out, args.depth_scale, args.split)
         K = ",".join(f"{v:.7g}" for v in done["K"][[0, 1, 0, 1], [0, 1, 2, 2]])
         print(f"wrote {done['frames']} frames to {args.out} in {time.perf_counter() - start:.1f} s "
               f"({100 * done['dropped_depth']:.1f}% of the depths beyond {65535 / args.depth_scale:.3f} m stored as 0); "

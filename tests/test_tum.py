@@ -1,0 +1,95 @@
+"""tcref.tum: quaternions against scipy, the association, a round trip of the bundled test town through
+the TUM layout (frames, poses, triplets, pairs and the benchmark's results the same), the error lines."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tcref import data, tum
+from tcref.__main__ import main as cli
+from tcref.evaluate import run_benchmark
+from tcref.synth import pairs
+
+ROOT = Path(__file__).resolve().parent.parent / "data_small"
+STREET = ["--max-distance", str(pairs.MAX_DISTANCE), "--max-angle", str(pairs.MAX_ANGLE), "--baseline-scale",
+          str(pairs.BASELINE_SCALE), "--frame-spacing", "0", "--frame-angle", "0"]  # the bundled data's sampling
+METHODS = ["identity", "sift_pnp", "intensity"]
+
+
+def test_quaternions_match_scipy_both_ways():
+    rotations = Rotation.random(200, random_state=0)
+    R = rotations.as_matrix()
+    assert np.allclose(tum.quaternion_to_matrix(rotations.as_quat()), R, atol=1e-12)  # scipy: (x, y, z, w)
+    for k in range(len(R)):
+        q = tum.matrix_to_quaternion(R[k])
+        assert q[3] >= 0 and np.allclose(np.abs(q @ rotations[k].as_quat()), 1, atol=1e-12)  # q or -q
+    for angle in (0.0, 1e-8, np.pi - 1e-7, np.pi):  # near identity and near a half turn
+        for axis in np.eye(3):
+            R_edge = Rotation.from_rotvec(angle * axis).as_matrix()
+            assert np.allclose(tum.quaternion_to_matrix(tum.matrix_to_quaternion(R_edge)), R_edge, atol=1e-12)
+
+
+def test_association_is_one_to_one_closest_first_within_the_tolerance():
+    rgb = np.array([0.0, 0.033, 0.066, 0.5])
+    depth = np.array([0.030, 0.040, 0.072, 0.9])
+    assert tum.associate(rgb, depth, 0.02) == [(1, 0), (2, 2)]
+    assert tum.associate(rgb, depth, 0.035) == [(1, 0), (2, 2)]  # 0.030 goes to 0.033 (closer than to 0.0)
+    assert tum.associate(rgb, depth, 0.045) == [(0, 1), (1, 0), (2, 2)]  # 0.0 takes the one left, 0.040
+
+
+@pytest.fixture(scope="module")
+def round_trip(tmp_path_factory):
+    """data_small's test town exported (depth in mm, at 1000 units per m: lossless) and imported back."""
+    folder = tmp_path_factory.mktemp("tum")
+    assert cli(["tum", "export", str(ROOT), "--split", "test", "--depth-scale", "1000", "--out", str(folder / "tum")]) == 0
+    sequences = sorted(str(p) for p in (folder / "tum").iterdir())
+    assert cli(["tum", "import", "--test", *sequences, "--K", "90,90,79.5,47.5", "--depth-scale", "1000", *STREET,
+                "--out", str(folder / "back")]) == 0
+    return folder
+
+
+def test_round_trip_keeps_frames_poses_intrinsics_triplets_and_pairs(round_trip):
+    back = round_trip / "back"
+    names = [s["name"] for s in data.load_manifest(ROOT)["sequences"] if s["split"] == "test"]
+    imported = [s["name"] for s in data.load_manifest(back)["sequences"]]
+    assert imported == [f"{n[:8]}{n}" for n in names]  # test_NN_ + the TUM folder's name
+    rename = dict(zip(names, imported))
+    for name in names[:3]:
+        for k in (0, 7, 19):
+            a, b = data.load_frame(ROOT, name, k), data.load_frame(back, rename[name], k)
+            assert (a.rgb == b.rgb).all() and (a.depth == b.depth).all() and (b.depth_true == b.depth).all()
+            assert (b.labels == 0).all() and (a.K == b.K).all()
+        assert np.allclose(data.load_poses(ROOT, name), data.load_poses(back, rename[name]), rtol=0, atol=1e-6)
+    for kind, load in (("triplets", data.load_triplets), ("pairs", data.load_pairs)):
+        original = [tuple(rename.get(v, v) for v in row) for row in load(ROOT, "test")]
+        assert load(back, "test") == original and len(original) == 240
+
+
+def test_depth_at_tum_factor_5000_is_within_its_quantisation_and_zero_beyond_13_m(round_trip, tmp_path):
+    sequence = round_trip / "tum" / "test_00_sunny"
+    assert cli(["tum", "import", "--test", str(sequence), "--K", "fr1", "--depth-scale", "1000", *STREET,
+                "--max-distance", "20", "--min-time-gap", "0.3", "--out", str(tmp_path / "one")]) == 0
+    metres = data.load_frame(round_trip / "back", "test_00_test_00_sunny", 3).depth[0].numpy()
+    tum.export_dataset(round_trip / "back", tmp_path / "tum5000", depth_scale=5000, split="test")
+    stamp = f"{3 * tum.EXPORT_PERIOD + tum.EXPORT_DEPTH_DELAY:.6f}"
+    stored = cv2.imread(str(tmp_path / "tum5000" / "test_00_test_00_sunny" / "depth" / f"{stamp}.png"), -1) / 5000
+    near = (metres > 0) & (metres < 65535 / 5000)
+    assert near.mean() > 0.3 and np.abs(stored[near] - metres[near]).max() <= 0.5 / 5000 + 1e-6
+    assert (stored[~near] == 0).all()
+    one = data.load_manifest(tmp_path / "one")  # one sequence: q from the same one, >= 0.3 s (3 frames) from r0
+    assert one["camera"]["K"][0] == [517.3, 0, 318.6]
+    triplets = data.load_triplets(tmp_path / "one", "test")
+    assert triplets and all(s == q and abs(r0 - iq) >= 3 for s, r0, _, q, iq in triplets)
+
+
+def test_the_benchmark_gives_the_same_results_through_both_readers(round_trip):
+    """Frames and pairs are identical, so every number is: compared exactly, all but the dataset's name."""
+    a, b = (run_benchmark(root, {}, METHODS, max_pairs=24, max_triplets=8, progress=False)
+            for root in (ROOT, round_trip / "back"))
+    assert a["methods"] == b["methods"] and a["failures"] == b["failures"]
+    for table, key in (("per_pair", "t_m"), ("per_pair", "r_deg"), ("per_triplet", "relative_pose_error_m")):
+        assert a[table][key] == b[table][key]
+    assert 0 < a["methods"]["sift_pnp"]["success@0.25"] < 1  # not a trivial agreement
