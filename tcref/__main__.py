@@ -17,7 +17,7 @@ COMMANDS = {  # command -> (module, one-line help)
     "evaluate": ("tcref.evaluate_cli", "the relocalization benchmark: results.json and plots"),
     "bench": ("tcref.bench_cli", "speed: ms per registration, triplets/s of training (JSON)"),
     "make-data": ("tcref.synth.cli", "render the bundled dataset data_small/ from a seed"),
-    "tum": ("tcref.tum", "TUM RGB-D sequences to a tcref dataset (import), a tcref dataset to them (export)"),
+    "tum": ("tcref.tum_cli", "TUM RGB-D sequences to a tcref dataset (import), a tcref dataset to them (export)"),
 }
 
 

@@ -45,7 +45,6 @@ import json
 import os
 import shutil
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
@@ -75,19 +74,18 @@ def quaternion_to_matrix(q):
 
 
 def matrix_to_quaternion(R):
-    """The unit quaternion (x, y, z, w), w >= 0, of a rotation matrix ``R`` (3, 3) (Shepperd's method:
-    the largest of 4w², 4x², 4y², 4z² is taken from the diagonal, the rest from the off-diagonal sums)."""
-    R = np.asarray(R, dtype=np.float64)
-    trace = np.trace(R)
-    squares = [1 + trace, 1 + 2 * R[0, 0] - trace, 1 + 2 * R[1, 1] - trace, 1 + 2 * R[2, 2] - trace]  # 4w², 4x², ...
-    k = int(np.argmax(squares))
-    s = 2 * np.sqrt(squares[k])  # 4 times the largest component
-    antisym = [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]  # 4w(x, y, z)
-    sym = {(1, 2): R[0, 1] + R[1, 0], (1, 3): R[0, 2] + R[2, 0], (2, 3): R[1, 2] + R[2, 1]}  # 4xy, 4xz, 4yz
-    wxyz = [squares[k] / s if i == k else (antisym[max(i, k) - 1] / s if 0 in (i, k) else sym[min(i, k), max(i, k)] / s)
-            for i in range(4)]
-    q = np.array(wxyz[1:] + wxyz[:1])
-    return q if q[3] >= 0 else -q
+    r"""The unit quaternion (x, y, z, w), w >= 0, of a rotation matrix ``R`` (3, 3), by Shepperd's method:
+    row k of the symmetric :math:`M = 4 q q^\top` (order w, x, y, z) is read off ``R``, and the row of the
+    largest diagonal entry :math:`4 q_k^2` divided by :math:`4 |q_k|`."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R, dtype=np.float64)
+    trace = r00 + r11 + r22
+    M = np.array([[1 + trace, r21 - r12, r02 - r20, r10 - r01],
+                  [r21 - r12, 1 + 2 * r00 - trace, r01 + r10, r02 + r20],
+                  [r02 - r20, r01 + r10, 1 + 2 * r11 - trace, r12 + r21],
+                  [r10 - r01, r02 + r20, r12 + r21, 1 + 2 * r22 - trace]])  # 4 q q^T, q = (w, x, y, z)
+    k = int(np.argmax(np.diag(M)))
+    w, x, y, z = M[k] / (2 * np.sqrt(M[k, k]))
+    return np.array([x, y, z, w]) if w >= 0 else -np.array([x, y, z, w])
 
 
 def parse_intrinsics(text):
@@ -102,24 +100,25 @@ def parse_intrinsics(text):
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
 
 
-def read_list(path, columns, what):
-    """A TUM list file as (timestamps (N,), rows: list of the ``columns - 1`` other fields as strings)."""
+def read_list(path, what, numeric=False):
+    """A TUM list file (``what``: its fields, e.g. ``"timestamp filename"``) as timestamps (N,) and rows:
+    the other fields of each line, as floats if ``numeric`` else strings."""
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file (a TUM RGB-D sequence holds rgb.txt, depth.txt, "
                                 f"groundtruth.txt)")
-    stamps, rows = [], []
+    columns, stamps, rows = len(what.split()), [], []
     for n, line in enumerate(path.read_text().splitlines(), 1):
         fields = line.split()
         if not fields or line.lstrip().startswith("#"):
             continue
         try:
-            stamps.append(float(fields[0]))
-            numbers = [float(v) for v in fields[1:]] if columns == 8 else fields[1:]
+            values = [float(v) for v in fields] if numeric else [float(fields[0]), *fields[1:]]
         except ValueError:
-            numbers = []
-        if len(fields) != columns or len(numbers) != columns - 1 or not np.isfinite(stamps[-1]):
+            values = []
+        if len(values) != columns or not np.isfinite(values[0]) or (numeric and not np.isfinite(values).all()):
             raise ValueError(f"{path}, line {n}: expected '{what}' ({columns} fields), got {line.strip()!r}")
-        rows.append(numbers)
+        stamps.append(values[0])
+        rows.append(values[1:])
     return np.array(stamps), rows
 
 
@@ -147,9 +146,9 @@ def read_sequence(folder, tolerance=TOLERANCE):
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such folder (expected a TUM RGB-D sequence)")
-    t_rgb, rgb = read_list(folder / "rgb.txt", 2, "timestamp filename")
-    t_depth, depth = read_list(folder / "depth.txt", 2, "timestamp filename")
-    t_pose, poses = read_list(folder / "groundtruth.txt", 8, "timestamp tx ty tz qx qy qz qw")
+    t_rgb, rgb = read_list(folder / "rgb.txt", "timestamp filename")
+    t_depth, depth = read_list(folder / "depth.txt", "timestamp filename")
+    t_pose, poses = read_list(folder / "groundtruth.txt", "timestamp tx ty tz qx qy qz qw", numeric=True)
     q = np.array(poses).reshape(-1, 7)[:, 3:]
     bad = np.flatnonzero(np.abs(np.linalg.norm(q, axis=1) - 1) > 0.01)
     if len(bad):
@@ -180,22 +179,16 @@ def keyframes(T_w_c, spacing=FRAME_SPACING, angle=FRAME_ANGLE):
 
 
 def _read_image(path, channels, dtype, what):
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if Path(path).is_file() else None
+    """The image at ``path``, checked to have ``channels`` (1 or 3) and ``dtype``."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
-        raise (ValueError if Path(path).is_file() else FileNotFoundError)(
-            f"{path}: {'no such file' if not Path(path).is_file() else 'could not read it as an image'}")
-    if (image.ndim == 3) != (channels == 3) or (channels == 3 and image.shape[2] != 3) or image.dtype != dtype:
-        got = f"{image.shape[2] if image.ndim == 3 else 1}-channel {image.dtype.name}"
-        raise ValueError(f"{path}: expected {what}, got a {got} image")
+        raise ValueError(f"{path}: expected {what}, could not read it as an image")
+    got = image.shape[2] if image.ndim == 3 else 1
+    if got != channels or image.dtype != dtype:
+        raise ValueError(f"{path}: expected {what}, got a {got}-channel {image.dtype.name} image")
     return image
-
-
-def _copy_png(source, target, image):
-    """Copy a PNG byte for byte (any other format: write ``image`` as one)."""
-    if source.suffix.lower() == ".png":
-        shutil.copyfile(source, target)
-    elif not cv2.imwrite(str(target), image):
-        raise OSError(f"could not write {target}")
 
 
 def _start(out, depth_scale):
@@ -248,17 +241,17 @@ def import_sequences(train, test, out, K, depth_scale=DEPTH_SCALE, tolerance=TOL
                 depth = _read_image(sequence["depth"][i], 1, np.uint16, "a 16-bit one-channel depth image")
                 if size is None:
                     size = (rgb.shape[1], rgb.shape[0])
-                    if size[0] % 16 or size[1] % 16:
-                        raise ValueError(f"{sequence['rgb'][i]}: expected W and H multiples of 16 (the network's "
-                                         f"four-level pyramid), got {size[0]}x{size[1]}")
+                    if size[0] % 16 or size[1] % 16 or min(size) < 32:
+                        raise ValueError(f"{sequence['rgb'][i]}: expected W and H multiples of 16, at least 32 (the "
+                                         f"network's four-level pyramid), got {size[0]}x{size[1]}")
                     labels = cv2.imencode(".png", np.zeros(size[::-1], np.uint8))[1].tobytes()
                 for path, image in ((sequence["rgb"][i], rgb), (sequence["depth"][i], depth)):
                     if (image.shape[1], image.shape[0]) != size:
                         raise ValueError(f"{path}: expected {size[0]}x{size[1]} pixels like the first colour "
                                          f"image, got {image.shape[1]}x{image.shape[0]}")
                 frame = f"{k:06d}.png"
-                _copy_png(sequence["rgb"][i], tmp / name / "rgb" / frame, rgb)
-                _copy_png(sequence["depth"][i], tmp / name / "depth" / frame, depth)
+                shutil.copyfile(sequence["rgb"][i], tmp / name / "rgb" / frame)  # OpenCV reads any format it holds
+                shutil.copyfile(sequence["depth"][i], tmp / name / "depth" / frame)
                 shutil.copyfile(tmp / name / "depth" / frame, tmp / name / "depth_true" / frame)
                 (tmp / name / "labels" / frame).write_bytes(labels)
             writer.write_poses_and_intrinsics(tmp / name, poses[name], K)
@@ -337,59 +330,3 @@ def export_dataset(root, out, depth_scale=DEPTH_SCALE, split=None):
         if tmp.exists():
             shutil.rmtree(tmp)
     return {"K": K, "frames": sum(s["frames"] for s in sequences), "dropped_depth": dropped / max(valid, 1)}
-
-
-def configure_parser(parser):
-    """Add ``tum import`` and ``tum export`` to ``parser`` (an ``argparse.ArgumentParser``)."""
-    sub = parser.add_subparsers(dest="tum_command", metavar="{import,export}", required=True)
-    read = sub.add_parser("import", help="TUM RGB-D sequences -> a tcref dataset (--train and/or --test)",
-                          description="TUM RGB-D sequences -> a tcref dataset for evaluate --data and train --data")
-    read.add_argument("--train", nargs="+", default=[], metavar="SEQ", help="sequence folders of the training split")
-    read.add_argument("--test", nargs="+", default=[], metavar="SEQ", help="sequence folders of the test split")
-    read.add_argument("--K", required=True, help=f"fx,fy,cx,cy in pixels, or one of {', '.join(PRESETS)}")
-    read.add_argument("--out", required=True, help="the dataset folder to write (must not exist or be empty)")
-    read.add_argument("--seed", type=int, default=0, help="seed of the triplet sampler (default 0)")
-    for option, default, text in (
-            ("--depth-scale", DEPTH_SCALE, "depth PNG units per metre"), ("--tolerance", TOLERANCE,
-            "s between associated timestamps"), ("--frame-spacing", FRAME_SPACING, "m moved between kept frames"),
-            ("--frame-angle", FRAME_ANGLE, "deg turned between kept frames (either one keeps a frame)"),
-            ("--max-distance", SAMPLING["max_distance"], "m between the cameras of r0 and q"),
-            ("--max-angle", SAMPLING["max_angle"], "deg between the cameras of r0 and q"),
-            ("--baseline-scale", SAMPLING["baseline_scale"], "m, lambda of q's weight exp(-baseline / lambda)"),
-            ("--min-time-gap", SAMPLING["min_time_gap"], "s between r0 and a q of its own sequence")):
-        read.add_argument(option, type=float, default=default, help=f"{text} (default {default:g})")
-    for split in PER_FRAME:
-        read.add_argument(f"--{split}-per-frame", type=int, default=PER_FRAME[split],
-                          help=f"{split} triplets drawn per r0 (default {PER_FRAME[split]})")
-    write = sub.add_parser("export", help="a tcref dataset -> one TUM RGB-D sequence per traversal",
-                           description="a tcref dataset -> one TUM RGB-D sequence per traversal")
-    write.add_argument("data", help="the tcref dataset folder (manifest.json inside), e.g. data_small")
-    write.add_argument("--out", required=True, help="the folder to write (must not exist or be empty)")
-    write.add_argument("--depth-scale", type=float, default=DEPTH_SCALE, help="depth PNG units per metre (default 5000)")
-    write.add_argument("--split", choices=("train", "test"), help="the traversals of this split only (default: all)")
-
-
-def main(args):
-    """Run ``tum import`` or ``tum export``; returns the exit status."""
-    start = time.perf_counter()
-    if args.tum_command == "export":
-        done = export_dataset(args.data, args.out, args.depth_scale, args.split)
-        K = ",".join(f"{v:.7g}" for v in done["K"][[0, 1, 0, 1], [0, 1, 2, 2]])
-        print(f"wrote {done['frames']} frames to {args.out} in {time.perf_counter() - start:.1f} s "
-              f"({100 * done['dropped_depth']:.1f}% of the depths beyond {65535 / args.depth_scale:.3f} m stored as 0); "
-              f"import with --K {K} --depth-scale {args.depth_scale:g}")
-        return 0
-    for option in ("min_time_gap", "max_distance", "max_angle", "baseline_scale", "tolerance"):
-        if not getattr(args, option) > 0:
-            raise ValueError(f"--{option.replace('_', '-')}: expected a positive number, got {getattr(args, option)}")
-    if min(args.frame_spacing, args.frame_angle) < 0 or min(args.train_per_frame, args.test_per_frame) < 1:
-        raise ValueError("--frame-spacing, --frame-angle: expected numbers >= 0; --*-per-frame: ints >= 1")
-    sampling = {k: getattr(args, k) for k in ("max_distance", "max_angle", "baseline_scale", "min_time_gap")}
-    manifest = import_sequences(args.train, args.test, args.out, parse_intrinsics(args.K), args.depth_scale,
-                                args.tolerance, args.frame_spacing, args.frame_angle, sampling,
-                                {"train": args.train_per_frame, "test": args.test_per_frame}, args.seed)
-    stats = manifest["statistics"]
-    print(f"wrote {stats['frames']} frames of {sum(manifest['source']['associated_frames'].values())} associated, "
-          f"{stats['train_triplets']['count']} train triplets, {stats['test_triplets']['count']} test triplets and "
-          f"{stats['test_pairs']['count']} test pairs to {args.out} in {time.perf_counter() - start:.1f} s")
-    return 0

@@ -1,6 +1,7 @@
 """tcref.tum: quaternions against scipy, the association, a round trip of the bundled test town through
 the TUM layout (frames, poses, triplets, pairs and the benchmark's results the same), the error lines."""
 
+import shutil
 from pathlib import Path
 
 import cv2
@@ -93,3 +94,62 @@ def test_the_benchmark_gives_the_same_results_through_both_readers(round_trip):
     for table, key in (("per_pair", "t_m"), ("per_pair", "r_deg"), ("per_triplet", "relative_pose_error_m")):
         assert a[table][key] == b[table][key]
     assert 0 < a["methods"]["sift_pnp"]["success@0.25"] < 1  # not a trivial agreement
+
+
+def _broken(round_trip, tmp_path, change):
+    """A copy of an exported sequence with ``change(folder)`` applied, imported: the error line."""
+    folder = tmp_path / "seq"
+    shutil.copytree(round_trip / "tum" / "test_00_sunny", folder)
+    change(folder)
+    return folder
+
+
+def _replace_line(path, number, text):
+    lines = path.read_text().splitlines()
+    lines[number - 1] = text
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _shift_depth_stamps(folder):
+    path = folder / "depth.txt"
+    path.write_text("".join(f"{float(t) + 100:.6f} {f}\n" for t, f in (line.split() for line in
+                                                                         path.read_text().splitlines()[2:])))
+
+
+@pytest.mark.parametrize("change, args, message", [
+    (lambda f: (f / "rgb.txt").unlink(), [], "rgb.txt: no such file"),
+    (lambda f: _replace_line(f / "groundtruth.txt", 5, "0.2 1 2 3 0 0 0"), [],
+     "groundtruth.txt, line 5: expected 'timestamp tx ty tz qx qy qz qw' (8 fields), got '0.2 1 2 3 0 0 0'"),
+    (lambda f: _replace_line(f / "groundtruth.txt", 3, "0.000000 1 2 3 0 0 0 2"), [],
+     "groundtruth.txt: expected unit quaternions qx qy qz qw, the one at timestamp 0.000000 has norm 2.0000"),
+    (_shift_depth_stamps, [], "no rgb.txt timestamp (0.000-1.900 s) has a depth.txt (100.005-101.905 s) and a "
+                              "groundtruth.txt (0.000-1.900 s) timestamp within 0.02 s"),
+    (lambda f: cv2.imwrite(str(f / "depth" / "0.505000.png"), np.zeros((48, 80), np.uint16)), [],
+     "0.505000.png: expected 160x96 pixels like the first colour image, got 80x48"),
+    (lambda f: cv2.imwrite(str(f / "depth" / "0.505000.png"), np.zeros((96, 160), np.uint8)), [],
+     "0.505000.png: expected a 16-bit one-channel depth image, got a 1-channel uint8 image"),
+    (lambda f: cv2.imwrite(str(f / "rgb" / "0.000000.png"), np.zeros((90, 160, 3), np.uint8)), [],
+     "0.000000.png: expected W and H multiples of 16, at least 32 (the network's four-level pyramid), "
+     "got 160x90"),
+    (lambda f: (f / "rgb" / "0.100000.png").unlink(), [], "0.100000.png: no such file"),
+    (lambda f: None, ["--K", "90,90,79.5"], "--K: expected fx,fy,cx,cy (4 numbers, pixels) or one of fr1, fr2, fr3, "
+                                            "ros, got '90,90,79.5'"),
+    (lambda f: None, ["--min-time-gap", "0"], "--min-time-gap: expected a positive number, got 0.0"),
+])
+def test_bad_input_ends_in_one_line_naming_the_file_or_option(round_trip, tmp_path, capsys, change, args, message):
+    folder = _broken(round_trip, tmp_path, change)
+    assert cli(["tum", "import", "--test", str(folder), "--K", "90,90,79.5,47.5", "--out", str(tmp_path / "out"),
+                *args]) == 2
+    error = capsys.readouterr().err
+    assert message in error and error.count("\n") == 1, error
+    assert not (tmp_path / "out").exists() and [p.name for p in tmp_path.iterdir()] == ["seq"]  # nothing left behind
+
+
+def test_import_refuses_a_full_output_folder_and_no_sequences(round_trip, tmp_path, capsys):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "notes.txt").write_text("a user's file")
+    sequence = str(round_trip / "tum" / "test_00_sunny")
+    assert cli(["tum", "import", "--test", sequence, "--K", "fr1", "--out", str(tmp_path / "out")]) == 2
+    assert "--out" in capsys.readouterr().err and (tmp_path / "out" / "notes.txt").exists()
+    assert cli(["tum", "import", "--K", "fr1", "--out", str(tmp_path / "new")]) == 2
+    assert "--train / --test: expected at least one TUM sequence folder" in capsys.readouterr().err
