@@ -192,7 +192,8 @@ def _read_image(path, channels, dtype, what):
 
 
 def _start(out, depth_scale):
-    """Check ``--out`` (a folder that does not exist or is empty) and ``--depth-scale``; a temporary folder beside it."""
+    """Check ``--out`` (a folder that does not exist or is empty) and ``--depth-scale``; returns a temporary
+    folder beside ``--out``, to be renamed to it when complete."""
     out = Path(out)
     check_output(out, "--out", folder=True)
     if out.exists() and any(out.iterdir()):
@@ -224,6 +225,13 @@ def import_sequences(train, test, out, K, depth_scale=DEPTH_SCALE, tolerance=TOL
     if not (train or test):
         raise ValueError("--train / --test: expected at least one TUM sequence folder")
     sampling, per_frame = {**SAMPLING, **(sampling or {})}, {**PER_FRAME, **(per_frame or {})}
+    for option, value in (("tolerance", tolerance), *((k, sampling[k]) for k in
+                                                      ("max_distance", "max_angle", "baseline_scale", "min_time_gap"))):
+        if not value > 0:
+            raise ValueError(f"--{option.replace('_', '-')}: expected a positive number, got {value}")
+    if not (min(frame_spacing, frame_angle) >= 0 and min(per_frame.values()) >= 1):
+        raise ValueError(f"--frame-spacing, --frame-angle: expected numbers >= 0, got {frame_spacing}, {frame_angle}; "
+                         f"--train-per-frame, --test-per-frame: ints >= 1, got {per_frame['train']}, {per_frame['test']}")
     names = [(split, f"{split}_{n:02d}_{Path(folder).resolve().name}", Path(folder))
              for split, folders in (("train", train), ("test", test)) for n, folder in enumerate(folders)]
     tmp = _start(out, depth_scale)
@@ -273,7 +281,8 @@ def import_sequences(train, test, out, K, depth_scale=DEPTH_SCALE, tolerance=TOL
                        "associated_frames": associated},
             "sequences": [{"name": name, "condition": conditions[name], "split": split, "frames": len(poses[name])}
                           for split, name, _ in names],
-            "triplets": {"train": "train_triplets.txt", "test": "test_triplets.txt"}, "pairs": {"test": "test_pairs.txt"},
+            "triplets": {"train": "train_triplets.txt", "test": "test_triplets.txt"},
+            "pairs": {"test": "test_pairs.txt"},
             "sampling": {**{k: list(v) if isinstance(v, tuple) else v for k, v in sampling.items()},
                          "triplets_per_frame": per_frame},
             "statistics": statistics,
@@ -317,14 +326,17 @@ def export_dataset(root, out, depth_scale=DEPTH_SCALE, split=None):
                 stored = _read_image(Path(root) / name / "depth" / f"{k:06d}.png", 1, np.uint16, "a 16-bit depth PNG")
                 units = np.round(stored * (manifest["depth_scale"] * depth_scale))
                 valid, dropped = valid + np.count_nonzero(units), dropped + np.count_nonzero(units > 65535)
-                cv2.imwrite(str(folder / "depth" / f"{t_depth}.png"), np.where(units > 65535, 0, units).astype(np.uint16))
+                if not cv2.imwrite(str(folder / "depth" / f"{t_depth}.png"),
+                                   np.where(units > 65535, 0, units).astype(np.uint16)):
+                    raise OSError(f"could not write {folder / 'depth' / t_depth}.png")
                 pose = np.concatenate([T_w_c[:3, 3], matrix_to_quaternion(T_w_c[:3, :3])])
                 lists["rgb"].append(f"{t_rgb} rgb/{t_rgb}.png")
                 lists["depth"].append(f"{t_depth} depth/{t_depth}.png")
                 lists["groundtruth"].append(t_rgb + "".join(f" {v:.9f}" for v in pose))
             for kind, lines in lists.items():
                 header = "timestamp tx ty tz qx qy qz qw" if kind == "groundtruth" else "timestamp filename"
-                (folder / f"{kind}.txt").write_text(f"# {kind} of tcref's {name}\n# {header}\n" + "\n".join(lines) + "\n")
+                (folder / f"{kind}.txt").write_text(f"# {kind} of tcref's {name}\n# {header}\n"
+                                                    + "".join(line + "\n" for line in lines))
         _move(tmp, out)
     finally:
         if tmp.exists():

@@ -36,7 +36,8 @@ def configure_parser(parser):
                            description="a tcref dataset -> one TUM RGB-D sequence per traversal")
     write.add_argument("data", help="the tcref dataset folder (manifest.json inside), e.g. data_small")
     write.add_argument("--out", required=True, help="the folder to write (must not exist or be empty)")
-    write.add_argument("--depth-scale", type=float, default=DEPTH_SCALE, help="depth PNG units per metre (default 5000)")
+    write.add_argument("--depth-scale", type=float, default=DEPTH_SCALE,
+                       help="depth PNG units per metre (default 5000)")
     write.add_argument("--split", choices=("train", "test"), help="the traversals of this split only (default: all)")
 
 
@@ -47,14 +48,9 @@ def main(args):
         done = export_dataset(args.data, args.out, args.depth_scale, args.split)
         K = ",".join(f"{v:.7g}" for v in done["K"][[0, 1, 0, 1], [0, 1, 2, 2]])
         print(f"wrote {done['frames']} frames to {args.out} in {time.perf_counter() - start:.1f} s "
-              f"({100 * done['dropped_depth']:.1f}% of the depths beyond {65535 / args.depth_scale:.3f} m stored as 0); "
-              f"import with --K {K} --depth-scale {args.depth_scale:g}")
+              f"({100 * done['dropped_depth']:.1f}% of the depths beyond {65535 / args.depth_scale:.3f} m "
+              f"stored as 0); import with --K {K} --depth-scale {args.depth_scale:g}")
         return 0
-    for option in ("min_time_gap", "max_distance", "max_angle", "baseline_scale", "tolerance"):
-        if not getattr(args, option) > 0:
-            raise ValueError(f"--{option.replace('_', '-')}: expected a positive number, got {getattr(args, option)}")
-    if min(args.frame_spacing, args.frame_angle) < 0 or min(args.train_per_frame, args.test_per_frame) < 1:
-        raise ValueError("--frame-spacing, --frame-angle: expected numbers >= 0; --*-per-frame: ints >= 1")
     sampling = {k: getattr(args, k) for k in ("max_distance", "max_angle", "baseline_scale", "min_time_gap")}
     manifest = import_sequences(args.train, args.test, args.out, parse_intrinsics(args.K), args.depth_scale,
                                 args.tolerance, args.frame_spacing, args.frame_angle, sampling,
@@ -63,4 +59,8 @@ def main(args):
     print(f"wrote {stats['frames']} frames of {sum(manifest['source']['associated_frames'].values())} associated, "
           f"{stats['train_triplets']['count']} train triplets, {stats['test_triplets']['count']} test triplets and "
           f"{stats['test_pairs']['count']} test pairs to {args.out} in {time.perf_counter() - start:.1f} s")
+    if any(stats[f"{split}_triplets"]["count"] == 0 for split, given in (("train", args.train), ("test", args.test))
+           if given):
+        print("a split has no triplets: no frame of another sequence (or of its own, --min-time-gap away) lies within "
+              "--max-distance and --max-angle of any r0; give a second sequence of the place, or wider limits")
     return 0

@@ -2,6 +2,8 @@
 the TUM layout (frames, poses, triplets, pairs and the benchmark's results the same), the error lines."""
 
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -45,7 +47,8 @@ def test_association_is_one_to_one_closest_first_within_the_tolerance():
 def round_trip(tmp_path_factory):
     """data_small's test town exported (depth in mm, at 1000 units per m: lossless) and imported back."""
     folder = tmp_path_factory.mktemp("tum")
-    assert cli(["tum", "export", str(ROOT), "--split", "test", "--depth-scale", "1000", "--out", str(folder / "tum")]) == 0
+    assert cli(["tum", "export", str(ROOT), "--split", "test", "--depth-scale", "1000",
+                "--out", str(folder / "tum")]) == 0
     sequences = sorted(str(p) for p in (folder / "tum").iterdir())
     assert cli(["tum", "import", "--test", *sequences, "--K", "90,90,79.5,47.5", "--depth-scale", "1000", *STREET,
                 "--out", str(folder / "back")]) == 0
@@ -153,3 +156,10 @@ def test_import_refuses_a_full_output_folder_and_no_sequences(round_trip, tmp_pa
     assert "--out" in capsys.readouterr().err and (tmp_path / "out" / "notes.txt").exists()
     assert cli(["tum", "import", "--K", "fr1", "--out", str(tmp_path / "new")]) == 2
     assert "--train / --test: expected at least one TUM sequence folder" in capsys.readouterr().err
+
+
+def test_help_imports_no_torch():
+    probe = ("import sys\nfrom tcref import __main__\ntry:\n    __main__.main(['tum', 'import', '--help'])\n"
+             "except SystemExit:\n    pass\nprint('torch' in sys.modules, file=sys.stderr)")
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert result.stderr.strip() == "False" and "--min-time-gap" in result.stdout
