@@ -19,17 +19,20 @@ scalar last, of
 
 The three streams are not synchronized: each colour frame takes the depth frame and the ground-truth
 line nearest in time, one to one, closest first, within ``--tolerance`` (0.02 s, as the TUM tools'
-association); colour frames left without either are skipped. The intrinsics are in no file:
+association; the pose is that line's, not interpolated); colour frames left without either are
+skipped. The intrinsics are in no file:
 ``--K fx,fy,cx,cy`` (pixel centres at integers) or a preset, ``fr1``, ``fr2``, ``fr3`` (the
 benchmark's calibrations, :data:`PRESETS`), or ``ros`` (its ROS default); lens distortion is ignored.
 
 **The import.** Along each sequence a frame is kept when its camera has moved ``--frame-spacing`` m or
 turned ``--frame-angle`` degrees from the last kept one (0 and 0 keep every frame). Triplets are drawn
 by tcref's own sampler, :func:`tcref.synth.pairs.sample_triplets`, with limits for a room instead of a
-street (:data:`SAMPLING`): :math:`r_1` is the next or previous kept frame (the relative pose
-:math:`T_{r_0 r_1}` odometry would give), :math:`q` a frame of another sequence of the same split, or of
-the same one at least ``--min-time-gap`` s from :math:`r_0`, within ``--max-distance`` m and
-``--max-angle`` degrees of it. The test pairs are the (r0, q) of the test triplets. A TUM sequence has
+street (:data:`SAMPLING`; a room's depths, 1-4 m, are about a tenth of the street's, so its 6 m, 0.9 m
+and ~1.5 m become 0.5 m, 0.1 m and 0.1 m, the angles staying): :math:`r_1` is the next or previous kept
+frame (the relative pose :math:`T_{r_0 r_1}`, what odometry would give and all that training uses),
+:math:`q` a frame of another sequence of the same split, or of the same one at least ``--min-time-gap``
+s (10) from :math:`r_0`, within ``--max-distance`` m and ``--max-angle`` degrees of it. The test pairs
+are the (r0, q) of the test triplets; ``timestamps.txt`` holds each kept frame's colour stamp. A TUM sequence has
 no labels and one depth: every frame gets **label 0 (unlabelled)**, and **depth_true is the sensor
 depth**, copied. Images of W × H pixels with W and H multiples of 16 (the network's four-level
 pyramid; TUM's 640 × 480 is), all of one size; PNGs are copied byte for byte. The tcref folder of a
@@ -38,7 +41,9 @@ sequence is ``<split>_<NN>_<its folder's name>``, the condition its folder's nam
 **The export** writes each traversal of a tcref dataset as a TUM sequence: frames 0.1 s apart, the
 depth stamped 5 ms after its colour frame (so that the import must associate them), depth at the factor
 given (at TUM's 5000, depths beyond 65535 / 5000 = 13.107 m are stored as 0), the
-ground truth at the colour frames' stamps; it prints the ``--K`` to import it with.
+ground truth at the colour frames' stamps; it prints the ``--K`` to import it with. Exported at factor
+1000 (tcref's millimetres) and imported back, a town gives the same frames, poses (to 1e-9 m), triplets,
+pairs and benchmark results as the original (``tests/test_tum.py``).
 """
 
 import json
@@ -230,8 +235,9 @@ def import_sequences(train, test, out, K, depth_scale=DEPTH_SCALE, tolerance=TOL
         if not value > 0:
             raise ValueError(f"--{option.replace('_', '-')}: expected a positive number, got {value}")
     if not (min(frame_spacing, frame_angle) >= 0 and min(per_frame.values()) >= 1):
-        raise ValueError(f"--frame-spacing, --frame-angle: expected numbers >= 0, got {frame_spacing}, {frame_angle}; "
-                         f"--train-per-frame, --test-per-frame: ints >= 1, got {per_frame['train']}, {per_frame['test']}")
+        raise ValueError(f"--frame-spacing, --frame-angle: expected numbers >= 0, got {frame_spacing}, "
+                         f"{frame_angle}; --train-per-frame, --test-per-frame: ints >= 1, got "
+                         f"{per_frame['train']}, {per_frame['test']}")
     names = [(split, f"{split}_{n:02d}_{Path(folder).resolve().name}", Path(folder))
              for split, folders in (("train", train), ("test", test)) for n, folder in enumerate(folders)]
     tmp = _start(out, depth_scale)
