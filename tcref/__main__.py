@@ -19,6 +19,7 @@ COMMANDS = {  # command -> (module, one-line help)
     "real-bench": ("tcref.real_bench_cli", "every method on a real stereo pair (Middlebury), cut and resized"),
     "bench": ("tcref.bench_cli", "speed: ms per registration, triplets/s of training (JSON)"),
     "make-data": ("tcref.synth.cli", "render the bundled dataset data_small/ from a seed"),
+    "tum": ("tcref.tum_cli", "TUM RGB-D sequences to a tcref dataset (import), a tcref dataset to them (export)"),
 }
 
 
