@@ -154,6 +154,19 @@ def depth_from_disparity(stereo):
     return np.where(np.isfinite(depth) & (d > 0) & (depth > 0), depth, 0.0).astype(np.float32)
 
 
+def save_rgbd(stereo, folder):
+    """Write the pair as ``python -m tcref register`` reads it: ``left.png``, ``right.png`` (8-bit RGB) and
+    ``depth.png`` (the left image's depth, 16-bit millimetres, 0 = unknown) in ``folder``; returns the ``--K``
+    and ``--K-query`` arguments ``"fx,fy,cx,cy"`` of the two cameras."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, rgb in (("left.png", stereo.left), ("right.png", stereo.right)):
+        cv2.imwrite(str(folder / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    millimetres = np.clip(np.rint(depth_from_disparity(stereo) * 1000), 0, 65535).astype(np.uint16)
+    cv2.imwrite(str(folder / "depth.png"), millimetres)
+    return tuple(",".join(f"{x:g}" for x in (K[0, 0], K[1, 1], K[0, 2], K[1, 2])) for K in (stereo.K_left, stereo.K_right))
+
+
 def true_pose(stereo):
     """``T_q_r`` ``(4, 4)`` float64 of the right camera (query) from the left (reference): ``(-B, 0, 0)``."""
     T = np.eye(4)

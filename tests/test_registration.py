@@ -88,3 +88,24 @@ def test_the_command_names_what_is_wrong(tmp_path, monkeypatch, capsys, half_pai
     ]:
         assert cli.main(argv) == 2, argv
         one_line_error(capsys, *names)
+
+
+def test_the_readme_register_example(tmp_path, monkeypatch, capsys):
+    """The two commands of README.md's "Your own images", as a user pastes them, in an empty folder."""
+    import shlex
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = readme.split("## Your own images", 1)[1].split("```bash\n", 1)[1].split("```", 1)[0]
+    write, register = block.replace("\\\n", " ").strip().splitlines()
+    monkeypatch.chdir(tmp_path)
+    assert write.startswith('python -c "') and "save_rgbd" in write
+    exec(shlex.split(write)[2], {})
+    argv = shlex.split(register)
+    assert argv[:3] == ["python", "-m", "tcref"]
+    assert cli.main(argv[3:]) == 0
+    out = capsys.readouterr().out
+    x = float(out.split("translation [")[1].split()[0])
+    assert abs(x + 0.193) < 0.005 and (tmp_path / "register.png").is_file()
+    K, K_query = middlebury.save_rgbd(middlebury.skimage_motorcycle(), tmp_path / "again")
+    assert f"--K {K}" in register and f"--K-query {K_query}" in register
