@@ -86,19 +86,24 @@ def round_size(height, width, multiple=MULTIPLE):
     return tuple(max(2 * multiple, multiple * round(side / multiple)) for side in (height, width))
 
 
-def stage_sizes(size, trained_size, multiple=MULTIPLE):
+def stage_sizes(size, trained_size, max_stages=None, multiple=MULTIPLE):
     r"""The image sizes ``[(H, W), ...]`` of the cascade for an input of ``size`` ``(H, W)`` and features made for
     ``trained_size`` ``(H_0, W_0)``, smallest first, the last the input's own (rounded to ``multiple``).
 
     :math:`n = 1 + \max(0, \mathrm{round}(\log_2(\sqrt{HW / (H_0 W_0)})))` stages, stage :math:`s` at
     :math:`2^{s-n}` of the input: an input at the trained size gets one stage (the plain pyramid), one at
     twice it two, a 741×500 image and a 160×96 network three (185×125 → 370×250 → 741×500, each rounded).
+    With ``max_stages``, only the smallest ``max_stages`` of them: the answer then comes from an image smaller
+    than the input (faster; a pose is metric, so it is the input's pose all the same).
     """
     (H, W), (H_0, W_0) = size, trained_size
     if min(H, W, H_0, W_0) < 1:
         raise ValueError(f"size and trained_size: expected positive (H, W), got {size} and {trained_size}")
+    if max_stages is not None and (not isinstance(max_stages, int) or max_stages < 1):
+        raise ValueError(f"max_stages: expected None or an int >= 1, got {max_stages!r}")
     stages = 1 + max(0, round(math.log2(math.sqrt(H * W / (H_0 * W_0)))))
-    return [round_size(H / 2 ** k, W / 2 ** k, multiple) for k in reversed(range(stages))]
+    sizes = [round_size(H / 2 ** k, W / 2 ** k, multiple) for k in reversed(range(stages))]
+    return sizes[:max_stages]
 
 
 def align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, T_init=None, iterations=STAGE_ITERATIONS,
