@@ -32,6 +32,7 @@ def main(args):
     import torch  # here, not above: --help needs neither torch nor the solver
 
     from tcref import evaluate, floats, report
+    from tcref.baselines import label
 
     start = time.perf_counter()
     report.use_file_backend()
@@ -43,29 +44,42 @@ def main(args):
                                 f"the repository root, or rebuild it with python -m tcref make-data --out data_small")
     check_output(args.out, "--out", folder=True)
     networks = evaluate.load_networks([root / "models" / name for name in ("warmstart.pt", "ours.pt", "ours_vo.pt")])
+    print(f"tcref demo: {args.max_pairs or 'all'} of the bundled test pairs. Each is a query image to place against "
+          f"a reference image\nof the map; every method starts from no motion (the identity).")
     print(floats.describe())
+    print("  (where a failed alignment ends depends on these; the success rates move at most by a borderline pair)")
     results = evaluate.run_benchmark(root, networks, max_pairs=args.max_pairs, max_triplets=args.max_triplets,
                                      progress=not args.quiet)
     print(f"\nRelocalization of {results['pairs']} of the {results['test_pairs']} test pairs of {root} "
           f"(python -m tcref evaluate runs them all), from the identity:")
     print(report.format_table(results))
+    print(report.TABLE_LEGEND)
     print(f"\nPairs with a night frame ({results['night']['identity']['n']}):")
     print(report.format_table(results, "night"))
-    print(f"\nThe ceiling: the direct methods started at the true pose (the bound their alignment puts on them):")
+    print("\nThe ceiling: the direct methods started at the true pose, which they have only to keep:")
     print(report.format_ceiling(results))
     failures = {m: n for m, n in results["failures"].items() if n}
     if failures:
-        print("\nPnP failures (identity answered): " + ", ".join(f"{m} {n}" for m, n in failures.items()))
+        print(f"\nPnP gave up (too few matches) and answered the identity on: "
+              + ", ".join(f"{label(m)} {n}" for m, n in failures.items()) + f" of the {results['pairs']} pairs")
     if results["triplets"]:
         rpe = results["relative_pose_error"]["methods"]
-        print(f"\nMedian relative pose error over {results['triplets']} test triplets (no ground truth): "
-              + ", ".join(f"{m} {v['median_m']:.3f} m" for m, v in rpe.items()))
+        print(f"\nRelative pose error over {results['triplets']} test triplets, no ground truth needed: a query "
+              "registered against two\nreferences r0, r1 of known relative pose should close the loop r0 -> q -> r1 "
+              "-> r0. The median length of\nthe loop's translation (lower is better; the identity's is the "
+              "references' own distance):")
+        for m, v in rpe.items():
+            print(f"  {label(m):<17}{v['median_m']:.3f} m")
     saliency = results.get("relative_saliency", {})
-    for name in ("car", "person"):
+    if any(name in saliency for name in ("car", "person")):
+        print(f"\nRelative saliency weight of {label(results['relative_saliency_method'])}: a class's share of the "
+              f"saliency over its share of the\npixels; 1: weighted as the average pixel, below 1: trusted less. "
+              f"Levels 0 (finest) to 3:")
+    for name, plural in (("car", "cars"), ("person", "people")):
         if name in saliency:
-            print(f"Relative saliency of '{name}' ({results['relative_saliency_method']}), levels 0-3: "
-                  + ", ".join(f"{v:.2f}" for v in saliency[name]))
+            print(f"  {plural:<8}" + ", ".join(f"{v:.2f}" for v in saliency[name]))
     paths = report.write_outputs(results, args.out)
-    print(f"\nwrote {len(paths)} files to {Path(args.out)}/ ({', '.join(p.name for p in paths)}) "
-          f"in {time.perf_counter() - start:.0f} s")
+    print(f"\nwrote {len(paths)} files to {Path(args.out)}/ in {time.perf_counter() - start:.0f} s:")
+    for path in paths:
+        print(f"  {path.name:<38}{report.FILES.get(path.stem, '')}")
     return 0

@@ -10,8 +10,20 @@ from tcref import baselines
 from tcref.files import write_atomically, write_json
 
 
+TABLE_LEGEND = ("<0.1 m, <0.25 m, <0.5 m: share of the pairs whose estimated query camera lies within that distance\n"
+                "of the true one; median t, median R: median translation and rotation error; AUC@1m: the area\n"
+                "under the cumulative accuracy curve up to 1 m (1: every pair exact); n: pairs")
+FILES = {"results": "every number above, per pair and per triplet",
+         "cumulative_accuracy": "share of pairs within each error, per method",
+         "cumulative_accuracy_by_condition": "the same per pair of conditions",
+         "relative_pose_error": "median loop error per pair of conditions",
+         "relative_saliency": "saliency per class and level",
+         "coverage": "accuracy among the pairs a method is most confident of"}  # file stem -> what it shows
+
+
 def format_ceiling(results):
-    """The ceiling as aligned text: within 0.25 m from the identity, then from the truth per schedule."""
+    """The ceiling as aligned text: within 0.25 m from the identity, then from the truth per schedule,
+    followed by a line that says what the columns are."""
     keys = list(next(iter(results["ceiling"].values()), {}))
     starts = results.get("starts", 1)
     header = f"{'method':<17}{'identity' if starts == 1 else f'{starts} starts':>10}" + "".join(
@@ -21,6 +33,10 @@ def format_ceiling(results):
     for m, row in results["ceiling"].items():
         lines.append(f"{baselines.label(m):<17}{results['methods'][m]['success@0.25']:>10.1%}"
                      + "".join(f"{row[k]:>18.1%}" for k in keys))
+    first = "identity: from no motion, as in the accuracy table" if starts == 1 else \
+        f"{starts} starts: the best of {starts} starting poses"
+    lines.append(first + "; truth a,b,c,d: from the true pose with a, b, c, d\n"
+                 "Gauss-Newton iterations on levels 3 (coarsest) to 0 (finest); a 0 skips the level")
     return "\n".join(lines)
 
 

@@ -7,6 +7,7 @@ figure of the project reads the same way.
 """
 
 import math
+import textwrap
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -48,7 +49,8 @@ def _per_pair(results, mask=None):
 def figure_cumulative(results, title=None):
     """One panel: every method on every evaluated test pair."""
     figure, ax = plt.subplots(figsize=(6, 4.2))
-    title = title or f"Cumulative relocalization accuracy ({results['pairs']} test pairs)"
+    title = title or (f"Cumulative relocalization accuracy ({results['pairs']} test pairs, from the identity)\n"
+                      "higher at a small threshold is better")
     plot_cumulative(ax, _per_pair(results), title)
     ax.legend(loc="upper left", fontsize=8)  # the curves rise from the lower left
     figure.tight_layout()
@@ -91,7 +93,7 @@ def figure_cumulative_grid(results, columns=4, min_pairs=MIN_PANEL_PAIRS):
     panels, left_out = cumulative_groups(results, min_pairs)
     rows = math.ceil((len(panels) + 1) / columns)  # + 1: a panel for the legend
     figure, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 2.6 * rows), squeeze=False,
-                                sharex=True, sharey=True)
+                                sharex=True, sharey=True, layout="constrained")
     for ax, (title, mask) in zip(axes.flat, panels):
         plot_cumulative(ax, _per_pair(results, mask), title)
         ax.label_outer()
@@ -100,12 +102,12 @@ def figure_cumulative_grid(results, columns=4, min_pairs=MIN_PANEL_PAIRS):
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
     spare[0].legend(handles, labels, loc="center", fontsize=9, title="method")
-    title = "Cumulative relocalization accuracy per pair of conditions (reference and query, either way)"
+    title = ("Cumulative relocalization accuracy per pair of conditions (reference and query, either way);\n"
+             "in brackets: the test pairs of a panel")
     if left_out:
-        title += "\nnot drawn, fewer than {} pairs: {}".format(
-            min_pairs, ", ".join(f"{k.replace('/', ' – ')} ({n})" for k, n in left_out.items()))
+        title += "\n" + textwrap.fill("not drawn, fewer than {} pairs: {}".format(
+            min_pairs, ", ".join(f"{k.replace('/', ' – ')} ({n})" for k, n in left_out.items())), 16 * columns + 20)
     figure.suptitle(title)
-    figure.tight_layout()
     return figure
 
 
@@ -124,7 +126,9 @@ def figure_relative_pose_error(results, methods=("identity", "ours_vo", "ours"))
     counts = np.array([[((rows == a) & (columns == b)).sum() for b in conditions] for a in conditions])
     matrices = {m: np.array([[np.nan if v is None else v for v in row] for row in rpe["methods"][m]["matrix"]])
                 for m in methods}
-    top = max([np.nanmax(a) for a in matrices.values() if np.isfinite(a).any()] + [1e-3])
+    largest = max([np.nanmax(a) for a in matrices.values() if np.isfinite(a).any()] + [1e-3])
+    identity = rpe["methods"].get("identity", {}).get("median_m")
+    top = min(largest, 2 * identity) if identity else largest  # one far cell must not wash out the others
     columns = min(max(len(methods), 1), 2)  # two matrices a row, so that the cells' text stays readable
     grid_rows = -(-max(len(methods), 1) // columns)
     figure, axes = plt.subplots(grid_rows, columns, figsize=(5.4 * columns, 5.0 * grid_rows), squeeze=False,
@@ -132,7 +136,7 @@ def figure_relative_pose_error(results, methods=("identity", "ours_vo", "ours"))
     for ax in axes.flat[len(methods):]:
         ax.set_axis_off()
     for ax, m in zip(axes.flat, methods):
-        image = ax.imshow(matrices[m], vmin=0, vmax=top, cmap="magma_r")
+        image = ax.imshow(np.minimum(matrices[m], top), vmin=0, vmax=top, cmap="magma_r")
         for (i, j), v in np.ndenumerate(matrices[m]):
             if np.isfinite(v):
                 ax.text(j, i, f"{v:.2f}\n{counts[i, j]}", ha="center", va="center", fontsize=9, linespacing=1.1,
@@ -143,8 +147,13 @@ def figure_relative_pose_error(results, methods=("identity", "ours_vo", "ours"))
         ax.set_yticklabels(conditions)
         ax.label_outer()
     if methods:
-        figure.colorbar(image, ax=axes.ravel().tolist(), label="median relative pose error (m)", shrink=0.8)
-    figure.suptitle("Relative pose error per pair of conditions\neach cell: the median (m), below it the number of triplets")
+        figure.colorbar(image, ax=axes.ravel().tolist(), label="median relative pose error (m)", shrink=0.8,
+                        extend="max" if top < largest else "neither")
+    capped = f"; colours end at {top:.1f} m, twice the identity's median" if top < largest else ""
+    figure.suptitle("Relative pose error per pair of conditions\n" + textwrap.fill(
+        "the translation of the loop r0 → q → r1 → r0 through two registrations of the query, no ground truth "
+        "needed (lower is better; the identity's is the references' own distance). Each cell: the median (m), "
+        f"below it the number of triplets{capped}", 40 * columns + 10), fontsize=11)
     return figure
 
 
@@ -156,7 +165,8 @@ def plot_relative_saliency(ax, mean, std, title=""):
         x = np.arange(len(classes)) + (levels - 1 - level - (levels - 1) / 2) * 0.18
         m = np.array([mean[c][level] for c in classes])
         s = np.array([std[c][level] for c in classes])
-        ax.errorbar(x, m, yerr=s, fmt="o", capsize=2, color=LEVEL_COLOURS[level], label=f"level {level}")
+        name = f"level {level}" + (" (finest)" if level == 0 else " (coarsest)" if level == levels - 1 else "")
+        ax.errorbar(x, m, yerr=s, fmt="o", capsize=2, color=LEVEL_COLOURS[level], label=name)
     ax.axhline(1.0, color="0.5", lw=1, zorder=0)
     ax.set_xticks(range(len(classes)))
     ax.set_xticklabels([c.replace("_", "\n") for c in classes])  # "road\nmarking": no label runs into the next
@@ -171,7 +181,10 @@ def figure_relative_saliency(results, method=None):
     figure, ax = plt.subplots(figsize=(9, 3.8))
     entry = results["relative_saliency_by_method"][method]
     plot_relative_saliency(ax, entry["mean"], entry["std"],
-                           f"Relative saliency weight per class and level, {label(method)}")
+                           f"Relative saliency weight per class and level, {label(method)} "
+                           "(mean ± std over the frames)\n"
+                           "a class's share of the saliency over its share of the pixels: 1 as the average pixel, "
+                           "below 1 trusted less")
     figure.tight_layout()
     return figure
 
@@ -179,7 +192,7 @@ def figure_relative_saliency(results, method=None):
 def figure_coverage(results):
     """Success within 0.25 m among the accepted pairs against the share accepted, most confident first: each
     method with the confidence score that separates its successes best (``results["confidence"]``)."""
-    figure, ax = plt.subplots(figsize=(6, 4))
+    figure, ax = plt.subplots(figsize=(10, 4.4), layout="constrained")
     for method, scores in results["confidence"].items():
         rated = {score: entry for score, entry in scores.items() if entry["separation"] is not None}
         if not rated:
@@ -187,15 +200,18 @@ def figure_coverage(results):
         score = max(rated, key=lambda name: rated[name]["separation"])
         share, success = np.array(rated[score]["coverage"]).T
         ax.plot(share, success, marker=".", color=COLOURS.get(method), lw=2 if method == "ours" else 1.3,
-                label=f"{label(method)} ({score}, separation {rated[score]['separation']:.2f})")
+                label=f"{label(method)}: {score}, {rated[score]['separation']:.2f}")
     ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="share of pairs accepted (most confident first)",
-           ylabel="within 0.25 m among the accepted", title=f"Coverage against accuracy ({results['pairs']} pairs)")
+           ylabel="within 0.25 m among the accepted",
+           title=f"Coverage against accuracy ({results['pairs']} pairs): each method accepts its most confident "
+                 "answers first")
     ax.grid(alpha=0.3)
     if ax.lines:
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), title_fontsize=8,
+                  title="method: confidence score, separation\n(separation: the chance that one of the\n"
+                        "method's successes scores above one of\nits failures; 0.5: chance, 1: perfect)")
     else:  # every method succeeded everywhere, or failed everywhere: no score has anything to separate
         ax.text(0.5, 0.5, "no method has both successes and failures to separate", ha="center", va="center")
-    figure.tight_layout()
     return figure
 
 

@@ -96,7 +96,8 @@ def test_demo_prints_its_float_settings_before_the_work(tmp_path, capsys, monkey
     monkeypatch.setattr(evaluate, "run_benchmark", stop)
     assert cli.main(["demo", "--out", str(tmp_path / "out"), "--quiet"]) == 2
     printed = capsys.readouterr()
-    assert printed.out.startswith("float settings: torch ") and "1 thread," in printed.out
+    lines = printed.out.splitlines()  # what the demo does, then the float settings, before any work
+    assert lines[0].startswith("tcref demo: ") and lines[2].startswith("float settings: torch ") and "1 thread," in lines[2]
     assert "stopped before the benchmark" in printed.err
 
 
