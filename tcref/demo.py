@@ -56,6 +56,9 @@ def main(args):
     print(report.TABLE_LEGEND)
     print(f"\nPairs with a night frame ({results['night']['identity']['n']}):")
     print(report.format_table(results, "night"))
+    gave_up = report.identity_on_night(results)
+    if gave_up:
+        print(f"({', '.join(map(label, gave_up))}: no night pair with enough matches, so the identity's answers)")
     print("\nThe ceiling: the direct methods started at the true pose, which they have only to keep:")
     print(report.format_ceiling(results))
     failures = {m: n for m, n in results["failures"].items() if n}

@@ -40,6 +40,13 @@ def format_ceiling(results):
     return "\n".join(lines)
 
 
+def identity_on_night(results):
+    """The methods whose every answer on the pairs with a night frame is the identity's (PnP that gave up)."""
+    per_pair, t = results["per_pair"], results["per_pair"]["t_m"]
+    night = [i for i, pair in enumerate(zip(per_pair["condition_r"], per_pair["condition_q"])) if "night" in pair]
+    return [m for m in t if m != "identity" and night and all(t[m][i] == t["identity"][i] for i in night)]
+
+
 def format_table(results, subset="methods", medians=True):
     """The accuracy table of ``results[subset]`` as aligned text (one row per method); ``medians=False`` leaves
     out the median errors, which over failed alignments depend on the last bits of the floats."""
