@@ -18,8 +18,8 @@ writing one such function and listing it.
 - ``iterations``: ms per registration of the plain pyramid (B = 8, C = 16) at 160×96 and 320×192 with
   16/12/8/4 iterations and at 320×192 with 128/96/64/32 (the schedule chosen there), interleaved, and
   their ratios to the first.
-- ``register``: ``tcref.register`` on one 640×480 pair (SIFT + Ours through the cascade over input sizes, and
-  Ours alone), each of its parts, and one plain registration at that size, interleaved (:func:`measure_register`).
+- ``register``: ``tcref.register`` on one 640×480 pair (SIFT + Ours through the cascade over input sizes, also
+  with its two smallest stages alone, and Ours alone), each of its parts, and one plain registration at that size, interleaved (:func:`measure_register`).
 - ``training``: training triplets/s (:func:`training_throughput`), full and VO loss, next to
   the same step with the solver's ``backend="reference"``, and their ratio.
 
@@ -233,6 +233,7 @@ def measure_register(args):
     sizes = cascade.stage_sizes((480, 640), net.image_size)
     runs = {"sift_ours": lambda: register_tensors(*pair, networks, "sift_ours"),
             "ours": lambda: register_tensors(*pair, networks, "ours"),
+            "sift_ours_2_stages": lambda: register_tensors(*pair, networks, "sift_ours", max_stages=2),
             "one_registration_640x480": lambda: baselines.cascade_pose("ours", {"ours": net}, *pair, sizes=sizes[-1:]),
             "sift_pnp": lambda: baselines.sift_pnp(*pair)}
     for height, width in sizes:

@@ -31,6 +31,9 @@ def configure_parser(parser):
     parser.add_argument("--checkpoint", nargs="+", metavar="PATH",
                         help="networks for the cascade, each used at the stages nearest the size it was trained "
                              "at (default: the bundled data_small/models/ours.pt, the 160x96 Ours)")
+    parser.add_argument("--max-stages", type=int, metavar="N",
+                        help="at most N stages of the cascade, the smallest: faster, the answer from a smaller image "
+                             "(default: up to the input's size)")
     parser.add_argument("--out", default=FIGURE, help="the figure to write (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: %(default)s)")
 
@@ -139,8 +142,9 @@ def describe(result, size, query_size):
     lines = []
     registered = result.sizes[-1]
     if tuple(registered) != tuple(size):
-        lines.append(f"resized: registered at {registered[1]}x{registered[0]} (the network needs multiples of 16), "
-                     f"the reference is {size[1]}x{size[0]}, the query {query_size[1]}x{query_size[0]}")
+        lines.append(f"resized: registered at {registered[1]}x{registered[0]}, the cascade's last stage (multiples of "
+                     f"16, as the network needs); the reference is {size[1]}x{size[0]}, the query "
+                     f"{query_size[1]}x{query_size[0]}")
     if result.method != "sift_pnp":
         lines.append("cascade over input sizes: " + " -> ".join(f"{w}x{h}" for h, w in result.sizes))
     T = result.T_q_r
@@ -181,7 +185,10 @@ def main(args):
     K_r = parse_intrinsics(args.K, "--K")
     K_q = K_r if args.K_query is None else parse_intrinsics(args.K_query, "--K-query")
     networks = None if args.method == "sift_pnp" or args.checkpoint is None else register.load_networks(args.checkpoint)
-    result = register.register(rgb_r, depth_r, K_r, rgb_q, K_q, method=args.method, networks=networks)
+    if args.max_stages is not None and args.max_stages < 1:
+        raise ValueError(f"--max-stages: expected a count >= 1, got {args.max_stages}")
+    result = register.register(rgb_r, depth_r, K_r, rgb_q, K_q, method=args.method, networks=networks,
+                               max_stages=args.max_stages)
     print(describe(result, rgb_r.shape[:2], rgb_q.shape[:2]))
     title = f"{args.method}: {Path(args.query).name} against {Path(args.reference).name}"
     write_figure(args.out, rgb_r, depth_r, K_r, rgb_q, K_q, result.T_q_r, title)

@@ -95,7 +95,7 @@ def _as_tensors(rgb_r, depth_r, K_r, rgb_q, K_q):
 
 
 @torch.no_grad()
-def register_tensors(rgb_r, depth_r, K_r, rgb_q, K_q, networks, method="sift_ours"):
+def register_tensors(rgb_r, depth_r, K_r, rgb_q, K_q, networks, method="sift_ours", max_stages=None):
     """:func:`register` on one pair of tcref tensors (``(1, 3, H, W)`` in [0, 1], ``(1, 1, H, W)`` metres,
     ``(1, 3, 3)``) with the networks of :func:`load_networks`: ``(T_q_r (4, 4) float64 tensor, cost, valid,
     inliers, start, sizes)``."""
@@ -109,14 +109,14 @@ def register_tensors(rgb_r, depth_r, K_r, rgb_q, K_q, networks, method="sift_our
             return T, float("nan"), float("nan"), inliers, "keypoints", [tuple(rgb_r.shape[-2:])]
     start = None if T_keypoints is None else torch.from_numpy(T_keypoints)[None]
     family = {"ours": tuple(networks)}
+    sizes = cascade.stage_sizes(tuple(rgb_r.shape[-2:]), baselines.trained_size("ours", family), max_stages)
     T, _, scores, from_keypoints = baselines.cascade_pose("ours", family, rgb_r, depth_r, K_r, rgb_q, K_q,
-                                                          T_keypoints=start)
-    sizes = cascade.stage_sizes(tuple(rgb_r.shape[-2:]), baselines.trained_size("ours", family))
+                                                          T_keypoints=start, sizes=sizes)
     return (T[0], -scores["cost"].item(), scores["valid"].item(), inliers,
             "keypoints" if from_keypoints.item() else "identity", sizes)
 
 
-def register(rgb_r, depth_r, K_r, rgb_q, K_q=None, method="sift_ours", networks=None):
+def register(rgb_r, depth_r, K_r, rgb_q, K_q=None, method="sift_ours", networks=None, max_stages=None):
     """Register a query image to a reference RGB-D image: their relative pose ``T_q_r``.
 
     Args:
@@ -125,6 +125,9 @@ def register(rgb_r, depth_r, K_r, rgb_q, K_q=None, method="sift_ours", networks=
         rgb_q: ``(H_q, W_q, 3)`` uint8 query RGB, any size. K_q: ``(3, 3)``; ``None`` for ``K_r`` (same camera).
         method: ``"sift_ours"`` (default), ``"ours"`` or ``"sift_pnp"`` (module docstring).
         networks: :func:`load_networks`'s tuple, ``None`` for the bundled ones.
+        max_stages: at most this many stages of the cascade, the smallest (``tcref.cascade.stage_sizes``): 2
+            registers a 640×480 pair at 320×240 at most, about a third of the time, and cost the real pair at
+            741×500 0.1–0.2 mm (``data_small/models/FINDINGS.md``, "Real images"); ``None``: up to the input's size.
 
     Returns:
         :class:`Registration`: ``.T_q_r`` ``(4, 4)`` float64 numpy, ``.cost`` (lower = a better match: on the
@@ -137,7 +140,7 @@ def register(rgb_r, depth_r, K_r, rgb_q, K_q=None, method="sift_ours", networks=
     K_q = K_r if K_q is None else K_q
     tensors = _as_tensors(rgb_r, depth_r, K_r, rgb_q, K_q)
     networks = load_networks() if networks is None and method != "sift_pnp" else networks
-    T, cost, valid, inliers, start, sizes = register_tensors(*tensors, networks, method)
+    T, cost, valid, inliers, start, sizes = register_tensors(*tensors, networks, method, max_stages)
     return Registration(T.numpy(), cost, valid, int(inliers), start, sizes, method)
 
 
