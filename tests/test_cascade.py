@@ -91,3 +91,40 @@ def test_align_cascade_checks_its_arguments():
         cascade.align_cascade([features], image, depth, K, image, K, [(32, 32), (64, 64)])
     with pytest.raises(ValueError, match="depth_r"):
         cascade.align_cascade(features, image, depth[:, :, :10], K, image, K, [(32, 32), (64, 64)])
+
+
+def test_networks_of_one_kind_at_two_sizes(tmp_path):
+    """Two checkpoints of one loss trained at different sizes form one method, each run nearest its size; a
+    network evaluated far from its size is named in a warning; two at the same size are refused."""
+    from tcref import evaluate
+
+    models = BUNDLED.parent
+    networks = evaluate.load_networks([models / "scale2" / "ours_320x192_long.pt", models / "ours.pt"])
+    small, large = networks["ours"]
+    assert small.image_size == (96, 160) and large.image_size == (192, 320)
+    assert baselines.network_at(networks["ours"], (96, 160)) is small
+    assert baselines.network_at(networks["ours"], (200, 330)) is large
+    assert baselines.trained_size("ours", networks) == (96, 160) and baselines.trained_size("intensity", {}) == (96, 160)
+    data = models.parent
+    assert evaluate.size_warnings(data, networks) == []  # 160x96 data: the 160x96 network runs it
+    (warning,) = evaluate.size_warnings(data, {"ours": large})
+    assert "320x192" in warning and "160x96" in warning and "--cascade" in warning
+    with pytest.raises(ValueError, match="same image size"):
+        evaluate.load_networks([models / "ours.pt", models / "ours.pt"])
+
+
+def test_at_its_own_size_the_cascade_is_the_pyramid():
+    """On the bundled 160x96 pairs the cascade has one stage: evaluate --cascade gives the plain run's errors,
+    pair for pair, Ours and SIFT + Ours alike."""
+    from tcref import evaluate
+
+    networks = evaluate.load_networks([BUNDLED])
+    runs = [evaluate.run_benchmark(BUNDLED.parents[1], networks, ["ours", "sift_ours"], max_pairs=8, max_triplets=0,
+                                   progress=False, cascade=cascade_on) for cascade_on in (False, True)]
+    assert runs[1]["cascade"] and not runs[0]["cascade"]
+    for name in ("ours", "sift_ours"):
+        assert runs[0]["per_pair"]["t_m"][name] == runs[1]["per_pair"]["t_m"][name]
+        assert runs[0]["per_pair"]["scores"][name] == runs[1]["per_pair"]["scores"][name]
+    with pytest.raises(ValueError, match="--cascade"):
+        evaluate.run_benchmark(BUNDLED.parents[1], networks, ["ours"], max_pairs=1, progress=False, cascade=True,
+                               guard=True)
