@@ -61,7 +61,6 @@ from tcref.net import CHECKPOINT_KIND, LEVELS, SMALL_WIDTHS, FeatureSaliencyNet
 from tcref.train_objective import ITERATIONS, backward_triplets
 from tcref.train_recipe import chain, differences, read_training, run_chain
 from tcref.train_step import optimizer_step
-from tcref.train_cli import configure_parser  # noqa: F401 (train's parser, as the notebooks build it)
 
 EFFECTIVE_BATCH = 16  # triplets per optimizer step (paper: gradient accumulation)
 COARSE_SALIENCY = tuple(f"saliency_heads.{level}." for level in (LEVELS - 2, LEVELS - 1))  # --coarse-saliency-lr

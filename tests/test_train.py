@@ -83,7 +83,7 @@ def test_schedule_is_the_papers():
 def parse_options(tmp_path, *options):
     """The trainer's arguments for a small run writing ``tmp_path / "net.pt"``; later options win."""
     parser = argparse.ArgumentParser()
-    train.configure_parser(parser)
+    train_cli.configure_parser(parser)
     return parser.parse_args(["--out", str(tmp_path / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
                               "--iterations", ",".join(map(str, ITERATIONS)), "--micro-batch", "8",
                               "--epoch-triplets", "16", "--steps", "3", "--quiet", *options])
@@ -332,3 +332,9 @@ def test_train_defaults_to_one_thread_and_its_help_says_so():
     assert parser.parse_args(["--out", "x.pt"]).threads == 1
     assert "(default: 1;" in " ".join(parser.format_help().split())
     assert list(train_cli.LOSSES) == list(train.PHASES)
+
+
+def test_the_loop_does_not_import_its_command_line():
+    """``tcref.train_cli`` imports ``tcref.train`` (in ``main``), never the other way: no circle."""
+    code = "import sys, tcref.train; print('tcref.train_cli' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
