@@ -4,13 +4,15 @@ Each command has a module that provides ``configure_parser(parser)`` and ``main(
 the module that owns its work, or a ``*_cli`` module beside it where that one imports torch,
 so that ``<command> --help`` answers without importing torch or the solver. A mistake in the user's
 input (a missing file, a wrong shape, a folder that would be overwritten) ends in one
-line naming what is wrong and exit status 2, not a traceback.
+line naming what is wrong and exit status 2, not a traceback; Ctrl-C ends in one line saying what was
+kept and how to go on (the module's ``interrupted(args)``, where it keeps anything) and exit status 130.
 """
 
 import argparse
 import importlib
 import sys
 
+NOTHING_KEPT = "nothing was written (its files are written when it finishes); run it again"  # on Ctrl-C
 COMMANDS = {  # command -> (module, one-line help)
     "demo": ("tcref.demo", "relocalize the bundled test pairs with every method; print the table"),
     "train": ("tcref.train_cli", "train the feature + saliency network (the paper's schedule)"),
@@ -29,11 +31,16 @@ def main(argv=None):
         if chosen == [name]:  # import only the module of the command being run
             importlib.import_module(module).configure_parser(command_parser)
     args = parser.parse_args(argv)
+    module = importlib.import_module(COMMANDS[args.command][0])
     try:
-        return importlib.import_module(COMMANDS[args.command][0]).main(args)
+        return module.main(args)
     except (ValueError, FileNotFoundError, FileExistsError) as error:
         print(f"python -m tcref {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        kept = module.interrupted(args) if hasattr(module, "interrupted") else NOTHING_KEPT
+        print(f"python -m tcref {args.command}: interrupted; {kept}", file=sys.stderr)
+        return 130  # 128 + SIGINT, as a shell reports it
 
 
 if __name__ == "__main__":

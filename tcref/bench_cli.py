@@ -7,7 +7,8 @@ checks every input and ``--out`` before the first measurement, then imports ``tc
 import os
 from pathlib import Path
 
-from tcref.files import bundled_root, check_output, write_json
+from tcref.files import check_output, dataset_folder, write_json
+from tcref.options import check_counts
 
 MEASUREMENTS = {  # name -> its function in tcref.bench, (args) -> JSON-serialisable result; run in this order
     "registration": "measure_registration",
@@ -38,16 +39,12 @@ def configure_parser(parser):
 
 
 def main(args):
-    if min(args.threads) < 1 or args.repeats < 1 or args.baseline_repeats < 1:
-        raise ValueError("--threads, --repeats and --baseline-repeats must be positive")
+    check_counts(("--threads", min(args.threads), 1), ("--repeats", args.repeats, 1),
+                 ("--baseline-repeats", args.baseline_repeats, 1))
     check_output(args.out, "--out")
     names = args.only or list(MEASUREMENTS)
     if "training" in names:
-        args.data = args.data or bundled_root()
-        if not (args.data / "manifest.json").is_file():
-            raise FileNotFoundError(f"--data {args.data}: no manifest.json there; expected a dataset folder "
-                                    f"(python -m tcref make-data --out {args.data}), or leave out the training "
-                                    f"measurement (--only)")
+        args.data = dataset_folder(args.data, "--data")
     import torch  # here, not above: --help and the checks above need neither torch nor the solver
 
     from tcref import bench

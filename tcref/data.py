@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from tcref import se3
+from tcref.files import dataset_folder
 
 
 class Frame(NamedTuple):
@@ -66,11 +67,7 @@ def load_manifest(root="data_small"):
         ``name``, ``condition``, ``split``, ``frames``), ``triplets`` {split: file},
         ``pairs`` {split: file}, ``seed``, ``depth_scale`` (m per PNG unit), ``labels``.
     """
-    path = Path(root) / "manifest.json"
-    if Path(root).is_file():
-        raise ValueError(f"{root}: is a file; expected a dataset folder (manifest.json inside)")
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file; make the dataset with python -m tcref make-data --out {root}")
+    path = dataset_folder(root, "root") / "manifest.json"  # (the message points at the bundled dataset)
     try:
         manifest = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as error:

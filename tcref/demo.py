@@ -12,7 +12,8 @@ that keeps it under a minute on 2 CPU cores; ``evaluate`` runs them all.
 import time
 from pathlib import Path
 
-from tcref.files import bundled_root, check_output
+from tcref.files import check_output, dataset_folder
+from tcref.options import check_counts
 
 PAIRS = 80  # test pairs the demo evaluates, spread evenly over the 240 (None: all of them)
 TRIPLETS = 80  # test triplets for the relative pose error (the same spread: their (r0, q) are the pairs)
@@ -35,12 +36,11 @@ def main(args):
 
     start = time.perf_counter()
     report.use_file_backend()
+    check_counts(("--threads", args.threads, 1), ("--max-pairs", args.max_pairs, 1),
+                 ("--max-triplets", args.max_triplets, 0))
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    root = bundled_root()
-    if not (root / "manifest.json").is_file():
-        raise FileNotFoundError(f"{root / 'manifest.json'}: the bundled dataset is missing; run the demo from "
-                                f"the repository root, or rebuild it with python -m tcref make-data --out data_small")
+    root = dataset_folder()  # the bundled one, from any folder
     check_output(args.out, "--out", folder=True)
     networks = evaluate.load_networks([root / "models" / name for name in ("warmstart.pt", "ours.pt", "ours_vo.pt")])
     print(floats.describe())

@@ -4,22 +4,25 @@ then :func:`tcref.evaluate.run_benchmark`, the table printed and ``results.json`
 
 from pathlib import Path
 
-from tcref.files import check_output
+from tcref.files import bundled_root, check_output, dataset_folder
+from tcref.options import check_counts
 
 METHODS = ("identity", "orb_pnp", "sift_pnp", "intensity", "handcrafted", "warmstart", "ours_vo", "ours",
            "sift_ours")  # baselines.NAMES
 ITERATIONS = (16, 12, 8, 4)  # tcref.baselines.ITERATIONS, the paper's, coarsest level first
-DEFAULT_CHECKPOINTS = ("data_small/models/warmstart.pt", "data_small/models/ours.pt", "data_small/models/ours_vo.pt")
+DEFAULT_CHECKPOINTS = ("warmstart.pt", "ours.pt", "ours_vo.pt")  # in the bundled dataset's models/
 
 
 def configure_parser(parser):
-    parser.add_argument("--data", default="data_small", help="dataset folder (default: %(default)s); "
+    parser.add_argument("--data", help="dataset folder (default: the bundled data_small/, found from any folder); "
                         "also a town made with python -m tcref make-data --seed N --out DIR")
-    parser.add_argument("--checkpoint", nargs="*", default=list(DEFAULT_CHECKPOINTS), metavar="PATH",
-                        help="trained networks (default: " + " ".join(DEFAULT_CHECKPOINTS) + "); give the "
-                             "flag alone for the classical methods only")
+    parser.add_argument("--checkpoint", nargs="*", metavar="PATH",
+                        help="trained networks (default: the bundled data_small/models/" + ", ".join(DEFAULT_CHECKPOINTS)
+                             + "); give the flag alone for the classical methods only")
     parser.add_argument("--out", help="folder for results.json and the plots (default: DATA/results)")
-    parser.add_argument("--methods", help="comma-separated subset of " + ",".join(METHODS))
+    parser.add_argument("--methods", help="comma-separated subset of " + ",".join(METHODS) + " (default: every "
+                        "one that can run: the classical ones, each network given by --checkpoint, and SIFT + Ours "
+                        "with Ours)")
     parser.add_argument("--max-pairs", type=int, help="evaluate this many test pairs, evenly spread (default: all)")
     parser.add_argument("--max-triplets", type=int,
                         help="test triplets for the relative pose error (default: all; 0: none)")
@@ -54,6 +57,17 @@ def parse_iterations(text):
     return iterations
 
 
+def parse_methods(text):
+    """``"ours,sift_pnp"`` -> ``["ours", "sift_pnp"]`` (``--methods``); ``None`` (left out) -> ``None``, every method."""
+    if text is None:
+        return None
+    unknown = [m for m in text.split(",") if m not in METHODS]
+    if unknown:
+        raise ValueError(f"--methods: expected a comma-separated subset of {','.join(METHODS)}; got {text!r}, "
+                         f"where {unknown[0]!r} is not one of them")
+    return text.split(",")
+
+
 def parse_fallback(texts):
     """``["ours:cost:-0.05"]`` -> ``{"ours": ("cost", -0.05)}`` (``--fallback``)."""
     fallback = {}
@@ -72,25 +86,20 @@ def main(args):
     from tcref import evaluate, floats, report
 
     report.use_file_backend()
-    if args.threads < 1:
-        raise ValueError(f"--threads: expected >= 1, got {args.threads}")
+    check_counts(("--threads", args.threads, 1), ("--max-pairs", args.max_pairs, 1),
+                 ("--max-triplets", args.max_triplets, 0), ("--batch-size", args.batch_size, 1))
     torch.set_num_threads(args.threads)
-    for option, count, least in (("--max-pairs", args.max_pairs, 1), ("--max-triplets", args.max_triplets, 0),
-                                 ("--batch-size", args.batch_size, 1)):
-        if count is not None and count < least:
-            raise ValueError(f"{option}: expected a count >= {least}, got {count}")
-    if Path(args.data).is_file():
-        raise ValueError(f"--data {args.data}: is a file; expected a dataset folder (manifest.json inside)")
-    out = Path(args.out or Path(args.data) / "results")
+    data = dataset_folder(args.data, "--data")
+    out = Path(args.out or data / "results")
     check_output(out, "--out", folder=True)
     iterations, fallback = parse_iterations(args.iterations), parse_fallback(args.fallback)
-    if not (Path(args.data) / "manifest.json").is_file():
-        raise FileNotFoundError(f"{Path(args.data) / 'manifest.json'}: no dataset there; make one with "
-                                f"python -m tcref make-data --out {args.data}")
-    networks = evaluate.load_networks(args.checkpoint)
-    methods = args.methods.split(",") if args.methods else None
+    methods = parse_methods(args.methods)
+    checkpoints = args.checkpoint
+    if checkpoints is None:  # the bundled networks, from any folder
+        checkpoints = [bundled_root() / "models" / name for name in DEFAULT_CHECKPOINTS]
+    networks = evaluate.load_networks(checkpoints)
     print(floats.describe())
-    results = evaluate.run_benchmark(args.data, networks, methods, args.max_pairs, args.max_triplets, args.batch_size,
+    results = evaluate.run_benchmark(data, networks, methods, args.max_pairs, args.max_triplets, args.batch_size,
                                      progress=not args.quiet, fallback=fallback, iterations=iterations,
                                      guard=args.guard, multistart=args.multistart)
     print(report.format_table(results))

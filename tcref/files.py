@@ -5,7 +5,8 @@ Every file tcref writes — checkpoints, results, benchmarks — goes to a tempo
 beside its destination, which is then renamed over it (``os.replace`` is atomic on one
 file system). :func:`check_output` runs before a command starts its work, so that a
 wrong ``--out`` fails at once, not after the work; :func:`read_checkpoint` is the one
-place that opens a checkpoint; :func:`bundled_root` finds the bundled dataset from any folder.
+place that opens a checkpoint; :func:`bundled_root` finds the bundled dataset from any folder, and
+:func:`dataset_folder` checks a dataset argument.
 """
 
 import json
@@ -52,14 +53,45 @@ def check_output(path, option, folder=False):
         raise ValueError(f"{option} {path}: the folder {parent} is not writable here") from None
 
 
+BESIDE = Path(__file__).resolve().parent.parent / "data_small"  # the bundled dataset of a source checkout
+
+
 def bundled_root():
     """``data_small/`` in the working directory if it has one, else the one beside the package
-    (which may not exist: the caller checks its ``manifest.json``)."""
+    (which may not exist: :func:`dataset_folder` checks its ``manifest.json``)."""
     here = Path("data_small")
     if (here / "manifest.json").is_file():
         return here
-    beside = Path(__file__).resolve().parent.parent / "data_small"
-    return beside if (beside / "manifest.json").is_file() else here
+    return BESIDE if (BESIDE / "manifest.json").is_file() else here
+
+
+def dataset_folder(path=None, option="--data"):
+    """The dataset folder ``path``, or the bundled one (:func:`bundled_root`) for ``None``, checked to hold
+    ``manifest.json``: the one check of a dataset argument, from any working directory.
+
+    Raises:
+        ValueError: ``path`` is a file.
+        FileNotFoundError: naming ``option`` and ``path``: no such folder, or one without ``manifest.json``
+        (the message points at the bundled dataset; it never suggests rendering into a folder that is not one);
+        for ``None``, that the bundled dataset is missing.
+    """
+    bundled = bundled_root()
+    if path is None:
+        if not (bundled / "manifest.json").is_file():
+            raise FileNotFoundError(f"the bundled dataset is missing: no data_small/manifest.json in this folder "
+                                    f"nor in {BESIDE}; render it with python -m tcref make-data --out {BESIDE}")
+        return bundled
+    path = Path(path)
+    expected = "expected a dataset folder (manifest.json inside)" + (
+        f", such as the bundled {bundled}" if (bundled / "manifest.json").is_file() else "")
+    if path.is_file():
+        raise ValueError(f"{option} {path}: is a file; {expected}")
+    if not path.is_dir():
+        raise FileNotFoundError(f"{option} {path}: no such folder; {expected}")
+    if not (path / "manifest.json").is_file():
+        raise FileNotFoundError(f"{option} {path}: no manifest.json in that folder, so it is not a tcref dataset; "
+                                f"{expected}")
+    return path
 
 
 TRAIN_CHECKPOINT = "a checkpoint written by python -m tcref train"

@@ -18,7 +18,8 @@ start's regression onto hand-made features (``warmstart``, ``tcref.warmstart``, 
   concatenation of seeded shuffled passes over the triplets (a ``DistributedSampler``
   with ``set_epoch(pass)``), so the schedule's epoch need not be a data pass;
 - ``--init CHECKPOINT`` starts from a trained network's weights with a fresh optimizer
-  (fine-tuning, e.g. Ours from the warm start) instead of random ones, and
+  (fine-tuning, e.g. Ours from the warm start) instead of random ones (``args.init`` ``None``; the
+  command line's default for the alignment losses is the bundled warm start, ``tcref.train_cli``), and
   ``--epoch-triplets 0`` leaves out the initialisation epoch;
 - ``--coarse-saliency-lr K`` steps the saliency heads of the two coarsest levels at K times
   the learning rate (default 1, the paper's; :func:`parameter_groups`). A deviation: the
@@ -56,7 +57,7 @@ from torch.utils.data import DistributedSampler, default_collate
 from tqdm import tqdm
 
 from tcref import warmstart
-from tcref.files import check_output, read_checkpoint, write_atomically
+from tcref.files import check_output, dataset_folder, read_checkpoint, write_atomically
 from tcref.net import CHECKPOINT_KIND, LEVELS, SMALL_WIDTHS, FeatureSaliencyNet
 from tcref.train_objective import ITERATIONS, backward_triplets
 from tcref.train_recipe import chain, differences, read_training, run_chain
@@ -156,14 +157,15 @@ def _phase_values(text, name, default, loss):
     return values
 
 
-def training_triplets(data):
+def training_triplets(data=None):
     """The training triplets of ``data``: one dataset root, or several joined by commas
-    (``"data_small,town11"``), pooled in that order."""
+    (``"data_small,town11"``), pooled in that order; ``None``: the bundled dataset, from any folder."""
     from tcref.data import TripletDataset
 
-    roots = [root for root in data.split(",") if root]
+    roots = [None] if data is None else [root for root in data.split(",") if root]
     if not roots:
         raise ValueError(f"--data: expected a dataset root or several joined by commas, got {data!r}")
+    roots = [dataset_folder(root, "--data") for root in roots]
     towns = [TripletDataset(root, "train") for root in roots]
     for root, town in zip(roots, towns):
         if not len(town):
@@ -215,8 +217,8 @@ def train_run(args, device, rank, world, dataset):
         raise FileExistsError(f"--out {args.out}: {' and '.join(existing)} already exist; --force replaces them, "
                               f"--resume continues the run")
     if loss == "full" and not (args.init or args.resume) and rank == 0:
-        print("warning: the full loss from random weights diverges; start from the warm start, "
-              "--init data_small/models/warmstart.pt (data_small/models/README.md, 'Training')", file=sys.stderr)
+        print("warning: the full loss from random weights diverged in every run of it (data_small/models/README.md, "
+              "'Training'); leave out --init random to start from the warm start", file=sys.stderr)
 
     torch.manual_seed(seed)
     net = FeatureSaliencyNet(widths).to(device)

@@ -127,8 +127,8 @@ def run_chain(args, train_run):
                                      f"of --recipe {args.recipe}; remove it or choose another --out")
                 continue
         part.resume = args.resume and path.exists()
-        if args.max_minutes is not None:
-            part.max_minutes = args.max_minutes - (time.perf_counter() - start) / 60
+        if args.max_minutes is not None:  # what is left of it; none left: stop after the first step
+            part.max_minutes = max(0.0, args.max_minutes - (time.perf_counter() - start) / 60)
         if not train_run(part):  # out of time: --resume goes on from here
             break
     return 0

@@ -2,6 +2,7 @@
 and what was expected, exit status 2, before any work; evaluate and demo print their float
 settings."""
 
+import argparse
 import json
 import os
 import subprocess
@@ -11,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from tcref import __main__ as cli
-from tcref import bench, demo, evaluate
+from tcref import bench, evaluate, files
 from test_files import BUNDLED, NOT_CHECKPOINTS, not_a_checkpoint
 
 DATA = str(BUNDLED.parents[1])
@@ -41,7 +42,7 @@ def test_a_file_that_is_not_a_checkpoint(tmp_path, capsys, monkeypatch, kind):
     (bundled / "manifest.json").write_text("{}")
     for name in {p.name for p in BUNDLED.parent.glob("*.pt")} | {"warmstart.pt"}:  # (the warm start's, to come)
         not_a_checkpoint(bundled / "models", kind, name)
-    monkeypatch.setattr(demo, "bundled_root", lambda: bundled)
+    monkeypatch.setattr(files, "bundled_root", lambda: bundled)
     assert cli.main(["demo", "--out", str(tmp_path / "demo_out")]) == 2
     one_line_error(capsys, bundled / "models", "expected")
 
@@ -131,3 +132,115 @@ def test_the_evaluate_command_line_names_the_benchmark_s_methods_and_schedule():
     from tcref import baselines, evaluate_cli
 
     assert evaluate_cli.METHODS == tuple(baselines.NAMES) and evaluate_cli.ITERATIONS == baselines.ITERATIONS
+
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(params=["repository root", "another folder"])
+def working_folder(request, tmp_path, monkeypatch):
+    """Each command line test runs from the repository root and from a folder with no data_small/ (holding a
+    folder ``tcref/`` without a dataset, as the repository root does)."""
+    folder = REPOSITORY if request.param == "repository root" else tmp_path
+    (folder / "tcref").mkdir(exist_ok=True)
+    monkeypatch.chdir(folder)
+    return folder
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["demo", "--threads", "0"], ["--threads", "expected an integer >= 1, got 0"]),
+    (["demo", "--max-pairs", "-3"], ["--max-pairs", ">= 1, got -3"]),
+    (["demo", "--max-pairs", "0"], ["--max-pairs", ">= 1, got 0"]),
+    (["demo", "--max-triplets", "-1"], ["--max-triplets", ">= 0, got -1"]),
+    (["evaluate", "--threads", "0"], ["--threads", ">= 1, got 0"]),
+    (["evaluate", "--data", "nowhere"], ["--data nowhere: no such folder", "manifest.json", "the bundled"]),
+    (["evaluate", "--data", "tcref"], ["--data tcref: no manifest.json", "not a tcref dataset", "the bundled"]),
+    (["evaluate", "--methods", ""], ["--methods", "got ''", "ours,sift_ours"]),
+    (["evaluate", "--methods", "ours,bogus"], ["--methods", "'bogus'", "warmstart,ours_vo,ours"]),
+    (["train", "--out", "n.pt", "--threads", "0"], ["--threads", ">= 1, got 0"]),
+    (["train", "--out", "n.pt", "--max-minutes", "-1"], ["--max-minutes", "got -1.0"]),
+    (["train", "--out", "n.pt", "--force", "--resume"], ["--force and --resume", "one of them"]),
+    (["train", "--out", "n.pt", "--data", "tcref"], ["--data tcref: no manifest.json"]),
+    (["train", "--out", "n.pt", "--val-data", "nowhere"], ["--val-data nowhere: no such folder"]),
+    (["bench", "--only", "training", "--repeats", "0"], ["--repeats", ">= 1, got 0"]),
+])
+def test_each_bad_option_gets_one_line_naming_it_from_any_folder(working_folder, capsys, argv, names):
+    before = sorted(p.name for p in working_folder.iterdir())
+    assert cli.main(argv) == 2, argv
+    error = one_line_error(capsys, *names)
+    assert "make-data --out tcref" not in error and "make-data --out nowhere" not in error  # never render into it
+    assert sorted(p.name for p in working_folder.iterdir()) == before  # before any work: nothing written
+
+
+def test_evaluate_finds_the_bundled_data_and_networks_from_any_folder(working_folder, tmp_path, capsys, monkeypatch):
+    seen = {}
+
+    def stop(root, networks, *args, **kwargs):
+        seen.update(root=root, networks=networks)
+        raise KeyboardInterrupt  # as Ctrl-C would, in the middle of the work
+
+    monkeypatch.setattr(evaluate, "run_benchmark", stop)
+    assert cli.main(["evaluate", "--out", str(tmp_path / "out"), "--quiet"]) == 130
+    assert (seen["root"] / "manifest.json").is_file() and sorted(seen["networks"]) == ["ours", "ours_vo", "warmstart"]
+    error = capsys.readouterr().err
+    assert error == "python -m tcref evaluate: interrupted; " + cli.NOTHING_KEPT + "\n"
+
+
+def test_train_starts_from_the_bundled_warm_start_unless_asked_for_random_weights(working_folder, capsys,
+                                                                                  monkeypatch):
+    from tcref import train
+
+    runs = []
+    monkeypatch.setattr(train, "train_run", lambda args, *rest: runs.append((args.init, len(rest[-1]))) or True)
+    warm_start = files.bundled_root() / "models" / "warmstart.pt"
+    for options, init in ((["--loss", "vo"], str(warm_start)), ([], str(warm_start)), (["--loss", "warmstart"], None),
+                          (["--init", "random"], None)):
+        assert cli.main(["train", "--out", "n.pt", *options]) == 0, options
+        assert runs[-1] == (init, 1920), options  # from the bundled data's 1920 training triplets
+    assert "warning: the full loss from random weights diverged" not in capsys.readouterr().err  # (train_run's)
+
+
+def test_train_says_what_ctrl_c_kept_and_how_to_go_on(tmp_path, capsys, monkeypatch):
+    from tcref import train
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "optimizer_step", interrupt)  # during the first step, after the first checkpoint
+    out = tmp_path / "n.pt"
+    assert cli.main(["train", "--data", DATA, "--out", str(out), "--loss", "vo", "--micro-batch", "16", "--quiet"]) == 130
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and "Traceback" not in error
+    assert f"interrupted; {out} holds the last checkpoint (written every 10 steps) and {tmp_path / 'n.csv'}" in error
+    assert error.endswith("continue with the same command and --resume\n") and out.is_file()
+
+
+def test_make_data_workers_leave_ctrl_c_to_the_parent():
+    """Ctrl-C reaches every process of the terminal: the rendering workers ignore it, so that only the parent
+    answers, with one line (``python -m tcref``), and removes its temporary folder."""
+    import signal
+
+    from tcref.synth import cli as make_data, writer
+
+    pool = writer._pool(1)
+    try:
+        assert pool.apply(signal.getsignal, (signal.SIGINT,)) == signal.SIG_IGN
+    finally:
+        pool.terminate()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the parent's own, restored
+    assert "nothing was written to town" in make_data.interrupted(argparse.Namespace(out="town"))
+
+
+def test_help_gives_every_default_and_the_bundled_step_count():
+    from tcref import evaluate_cli, train_cli
+    from tcref.data import TripletDataset
+
+    parser = argparse.ArgumentParser()
+    evaluate_cli.configure_parser(parser)
+    text = " ".join(parser.format_help().split())
+    assert "(default: every one that can run" in text and "data_small/models/warmstart.pt, ours.pt, ours_vo.pt" in text
+    training = len(TripletDataset(files.dataset_folder(), "train"))
+    assert train_cli.BUNDLED_STEPS == 2 * -(-training // 16)  # 2 epochs of 16 triplets a step
+    parser = argparse.ArgumentParser()
+    train_cli.configure_parser(parser)
+    assert f"{train_cli.BUNDLED_STEPS} on the bundled data" in " ".join(parser.format_help().split())

@@ -3,7 +3,7 @@
 import json
 
 from tcref import __main__ as cli
-from tcref import demo
+from tcref import files
 
 
 def test_demo_on_a_few_bundled_pairs(tmp_path, capsys):
@@ -24,13 +24,13 @@ def test_demo_on_a_few_bundled_pairs(tmp_path, capsys):
 
 def test_demo_names_the_missing_checkpoint(tmp_path, monkeypatch, capsys):
     (tmp_path / "manifest.json").write_text("{}")
-    monkeypatch.setattr(demo, "bundled_root", lambda: tmp_path)
+    monkeypatch.setattr(files, "bundled_root", lambda: tmp_path)
     assert cli.main(["demo", "--out", str(tmp_path / "out")]) == 2
     error = capsys.readouterr().err
     assert "models/warmstart.pt: no such checkpoint" in error and "python -m tcref train --loss warmstart" in error
 
 
 def test_demo_without_the_bundled_data(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(demo, "bundled_root", lambda: tmp_path / "data_small")
+    monkeypatch.setattr(files, "bundled_root", lambda: tmp_path / "data_small")
     assert cli.main(["demo"]) == 2
     assert "the bundled dataset is missing" in capsys.readouterr().err

@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from tcref import files
 from tcref.files import bundled_root, check_output, read_checkpoint, write_json
 from tcref.net import FeatureSaliencyNet
 
@@ -100,3 +101,22 @@ def test_write_json_replaces_the_file_whole(tmp_path):
     path = write_json(tmp_path / "r.json", {"a": 1})
     write_json(path, {"b": 2})
     assert path.read_text() == '{\n "b": 2\n}\n' and [p.name for p in tmp_path.iterdir()] == ["r.json"]
+
+
+def test_a_dataset_argument_is_checked_and_pointed_at_the_bundled_one(tmp_path, monkeypatch):
+    from tcref.files import dataset_folder
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "empty").mkdir()
+    bundled = BUNDLED.parents[1]
+    assert dataset_folder() == bundled and dataset_folder(bundled) == bundled
+    for path, kind, message in (("afile", ValueError, "--data afile: is a file"),
+                                ("nowhere", FileNotFoundError, "--data nowhere: no such folder"),
+                                ("empty", FileNotFoundError, "--data empty: no manifest.json in that folder")):
+        with pytest.raises(kind) as error:
+            dataset_folder(path)
+        assert str(error.value).startswith(message) and str(error.value).endswith(f"such as the bundled {bundled}")
+    monkeypatch.setattr(files, "BESIDE", tmp_path / "data_small")  # a copy of the package without its data
+    with pytest.raises(FileNotFoundError, match="the bundled dataset is missing: no data_small/manifest.json"):
+        dataset_folder()

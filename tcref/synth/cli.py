@@ -45,3 +45,9 @@ def main(args):
           f"{stats['test_triplets']['count']} test triplets and {stats['test_pairs']['count']} test pairs "
           f"to {args.out} in {time.perf_counter() - start:.0f} s")
     return 0
+
+
+def interrupted(args):
+    """What Ctrl-C leaves (``python -m tcref``'s one line): nothing, the frames rendered so far are removed."""
+    return (f"nothing was written to {args.out} (the frames rendered so far, in a temporary folder beside it, were "
+            f"removed); run the same command again")

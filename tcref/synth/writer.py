@@ -26,6 +26,7 @@ import json
 import multiprocessing
 import os
 import shutil
+import signal
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -171,13 +172,16 @@ def _start_worker():
 
 
 def _pool(workers):
-    """``workers`` fresh (spawned) processes, each with single-threaded numpy and OpenCV."""
+    """``workers`` fresh (spawned) processes, each with single-threaded numpy and OpenCV, that ignore Ctrl-C
+    (it reaches every process of the terminal: the parent alone answers it, with one line)."""
     variables = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
     saved = {name: os.environ.get(name) for name in variables}
     os.environ.update(dict.fromkeys(variables, "1"))  # read by numpy's BLAS when a worker imports it
+    interrupt = signal.signal(signal.SIGINT, signal.SIG_IGN)  # an ignored signal stays ignored in a spawned child
     try:
         return multiprocessing.get_context("spawn").Pool(workers, initializer=_start_worker)
     finally:
+        signal.signal(signal.SIGINT, interrupt)
         for name, value in saved.items():
             if value is None:
                 del os.environ[name]
