@@ -32,10 +32,11 @@ each term flows only into the iterates being judged (the paper does not say; thi
 keeps a term from pulling its own target). ``detach_final=False`` lets it flow
 into both.
 
-**Arguments by name.** The two losses take keyword arguments only, named after the paper's
+**Arguments by name.** The losses take keyword arguments only, named after the paper's
 symbols, in the paper's order: ``transform_consistency_loss(T_q_r0=..., T_q_r1=..., T_r0_r1=...)``
-is :math:`L_c(T_{q,r_0}, T_{q,r_1})`. Swapping the two estimates changes the loss, so a
-positional call, which could swap them silently, is a ``TypeError``.
+is :math:`L_c(T_{q,r_0}, T_{q,r_1})`, and ``total_loss(T_r0_r1=..., iterates_q_r0=..., iterates_q_r1=...,
+iterates_r1_r0=...)`` names each list of iterates. Swapping the two estimates (or the two lists)
+changes the loss, so a positional call, which could swap them silently, is a ``TypeError``.
 """
 
 import torch
@@ -94,14 +95,14 @@ def transform_accuracy_loss(*, T_r1_r0, T_r0_r1):
     return _l1_log(T_r0_r1 @ T_r1_r0)
 
 
-def total_loss(T_r0_r1, iterates_q_r0, iterates_q_r1, iterates_r1_r0, lam=1.0, detach_final=True):
+def total_loss(*, T_r0_r1, iterates_q_r0, iterates_q_r1, iterates_r1_r0, lam=1.0, detach_final=True):
     r"""Eq. (final-loss): consistency of every query iterate plus :math:`\lambda` times accuracy.
 
     Computed in float64 (the iterates are cast; gradients flow back in their dtype).
     Pass ``iterates_q_r0 = iterates_q_r1 = None`` for the accuracy term alone, the
     paper's "Ours (VO)".
 
-    Args:
+    Args (keyword only):
         T_r0_r1: ``(B, 4, 4)`` known relative pose of the references.
         iterates_q_r0, iterates_q_r1: lists of ``(B, 4, 4)``, every iterate of the two
             query alignments (``tcref.align.align_pyramid``), the last one :math:`T^*`;

@@ -97,7 +97,8 @@ def triplet_losses(net, batch, loss="full", lam=1.0, iterations=ITERATIONS, back
     Only ``T_r0_r1`` is read of the triplet's poses. Returns the dict of
     ``tcref.losses.total_loss``, entries ``(B,)``.
     """
-    return total_loss(batch["T_r0_r1"], *align_triplet(net, batch, loss, iterations, backend=backend), lam=lam)
+    q_r0, q_r1, r1_r0 = align_triplet(net, batch, loss, iterations, backend=backend)
+    return total_loss(T_r0_r1=batch["T_r0_r1"], iterates_q_r0=q_r0, iterates_q_r1=q_r1, iterates_r1_r0=r1_r0, lam=lam)
 
 
 def backward_unit_triplets(model, batch, loss, lam, iterations, scale, backend="auto"):
@@ -113,7 +114,8 @@ def backward_unit_triplets(model, batch, loss, lam, iterations, scale, backend="
     """
     outputs = model(triplet_images(batch, loss))
     leaves = [[x.detach().requires_grad_(True) for x in xs] for xs in outputs]
-    out = total_loss(batch["T_r0_r1"], *align_triplet(None, batch, loss, iterations, leaves, backend), lam=lam)
+    q_r0, q_r1, r1_r0 = align_triplet(None, batch, loss, iterations, leaves, backend)
+    out = total_loss(T_r0_r1=batch["T_r0_r1"], iterates_q_r0=q_r0, iterates_q_r1=q_r1, iterates_r1_r0=r1_r0, lam=lam)
     out["total"].sum().backward()  # into the leaves only
     B = len(out["total"])
     # (F B, ., h, w) each, frame-major rows; a level run with 0 iterations gets no gradient

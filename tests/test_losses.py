@@ -83,20 +83,34 @@ def iterates(seed, k=5, n=2):
     return list(random_poses(k * n, seed, scale=0.3).reshape(k, n, 4, 4).unbind(0))
 
 
+def named(T_r0_r1, q_r0, q_r1, r1_r0):
+    """``total_loss``'s keyword arguments."""
+    return dict(T_r0_r1=T_r0_r1, iterates_q_r0=q_r0, iterates_q_r1=q_r1, iterates_r1_r0=r1_r0)
+
+
 def test_total_loss_is_the_sum_of_eq_final_loss():
     T_r0_r1 = random_poses(2, 10)
     q_r0, q_r1, r1_r0 = iterates(1), iterates(2), iterates(3)
-    out = total_loss(T_r0_r1, q_r0, q_r1, r1_r0, lam=10.0)
+    out = total_loss(**named(T_r0_r1, q_r0, q_r1, r1_r0), lam=10.0)
     expected = sum(transform_consistency_loss(T_q_r0=q_r0[-1], T_q_r1=q_r1[k], T_r0_r1=T_r0_r1)
                    + transform_consistency_loss(T_q_r0=q_r0[k], T_q_r1=q_r1[-1], T_r0_r1=T_r0_r1)
                    + 10.0 * transform_accuracy_loss(T_r1_r0=r1_r0[k], T_r0_r1=T_r0_r1) for k in range(5))
     assert torch.allclose(out["total"], expected, atol=1e-12)
     assert torch.allclose(out["final_accuracy"], transform_accuracy_loss(T_r1_r0=r1_r0[-1], T_r0_r1=T_r0_r1))
-    vo = total_loss(T_r0_r1, None, None, r1_r0, lam=10.0)
+    vo = total_loss(**named(T_r0_r1, None, None, r1_r0), lam=10.0)
     assert set(vo) == {"total", "accuracy", "final_accuracy"}
     assert torch.allclose(vo["total"], 10 * out["accuracy"])
     with pytest.raises(ValueError, match="both"):
-        total_loss(T_r0_r1, q_r0, None, r1_r0)
+        total_loss(**named(T_r0_r1, q_r0, None, r1_r0))
+
+
+def test_every_loss_takes_its_poses_by_name_only():
+    """A positional call could swap the two query estimates (or their lists) silently: it is a TypeError."""
+    T = random_poses(2, 10)
+    for call in (lambda: transform_consistency_loss(T, T, T), lambda: transform_accuracy_loss(T, T),
+                 lambda: total_loss(T, [T], [T], [T])):
+        with pytest.raises(TypeError, match="positional"):
+            call()
 
 
 def test_final_estimates_detached_by_default():
@@ -105,7 +119,7 @@ def test_final_estimates_detached_by_default():
 
     def consistency_q_r1(detach_final):
         q_r0 = [se3.exp(xi[0]), se3.exp(xi[1])]  # the last one is T*_q_r0
-        out = total_loss(T_r0_r1, q_r0, iterates(2, k=2), iterates(3, k=2), detach_final=detach_final)
+        out = total_loss(**named(T_r0_r1, q_r0, iterates(2, k=2), iterates(3, k=2)), detach_final=detach_final)
         return out["consistency_q_r1"]  # depends on the q-r0 alignment only through T*_q_r0
 
     assert not consistency_q_r1(True).requires_grad
@@ -134,7 +148,7 @@ def test_gradient_reaches_every_network_parameter_through_the_solver():
     q_r1 = align_pyramid(F[1], S[1], depth, K, F[2], S[2], K, iterations=iterations)
     r1_r0 = align_pyramid(F[0], S[0], depth, K, F[1], S[1], K, iterations=iterations)
     assert len(q_r0) == len(q_r1) == len(r1_r0) == sum(iterations)
-    total_loss(T_r0_r1, q_r0, q_r1, r1_r0, lam=10.0)["total"].sum().backward()
+    total_loss(**named(T_r0_r1, q_r0, q_r1, r1_r0), lam=10.0)["total"].sum().backward()
     for name, p in net.named_parameters():
         assert p.grad is not None, name
         assert torch.isfinite(p.grad).all(), name

@@ -111,7 +111,8 @@ def test_unit_triplet_weight_is_the_mean_of_normalised_per_triplet_gradients(los
     net.load_state_dict(state)
     outputs = net(triplet_images(batch, loss))
     flat = [x for xs in outputs for x in xs]
-    total = total_loss(batch["T_r0_r1"], *align_triplet(None, batch, loss, ITERATIONS, outputs))["total"]
+    q_r0, q_r1, r1_r0 = align_triplet(None, batch, loss, ITERATIONS, outputs)
+    total = total_loss(T_r0_r1=batch["T_r0_r1"], iterates_q_r0=q_r0, iterates_q_r1=q_r1, iterates_r1_r0=r1_r0)["total"]
     expected = 0
     for i in range(3):
         at_outputs = torch.autograd.grad(total[i], flat, retain_graph=True)
