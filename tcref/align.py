@@ -1,3 +1,7 @@
+# SPDX-License-Identifier: MIT
+# Copyright (c) 2026 The tcref authors. Keep this notice, and tcref's LICENSE file, with any copy.
+# One of tcref's copy set (tcref.COPY_SET): it imports only torch and the seven other files. The modules
+# its docstrings name beyond those (tcref.guard, tcref.starts, tcref.unrolled, tcref.compiled, tests/) are tcref's.
 r"""Inverse-compositional Gauss-Newton registration of feature maps: one level, the pyramid.
 
 The registration of the paper (Eq. photometric-error) finds the pose of the query
@@ -47,7 +51,7 @@ point :math:`x`, so the new estimate is
 pixels, :math:`F_q(u) = F_r(u + \Delta)`, then at :math:`T = I`,
 :math:`r_u \approx \nabla F_r(u)\,\Delta`, so :math:`\delta` moves reference pixels by
 :math:`+\Delta`, and :math:`T \exp(-\delta)` sends pixel :math:`u` to :math:`u - \Delta`,
-where its content is in the query. ``tests/test_align.py`` checks the sign and the
+where its content is in the query. tcref's ``tests/test_align.py`` checks the sign and the
 recovery of known poses.)
 
 **Weights** :math:`w_u = S_r(u)\, S_q(u')\, w_\gamma(\lVert r_u\rVert)\, [u \text{ valid}]`,
@@ -65,19 +69,20 @@ damps :math:`H` by :math:`10^{-6}\,\mathrm{tr}(H)/6` (an empty or non-finite sys
 reference pixels by more than a quarter of the image (RMS) is shortened to that. Neither changes
 the step of a well-posed system measurably; together they keep every pose finite.
 
-**Two backends** (``backend`` of :func:`align`). ``"reference"`` runs :func:`reference_iterations`,
-these equations as tensor operations differentiated by autograd: what a reader copies, and what
-every other path is tested against. ``"compiled"`` runs the same arithmetic as numba loops with an
-analytic backward pass (``tcref.unrolled``, imported at its first use, never by ``import
-tcref.align``), equal to the reference to rounding. ``"auto"`` takes the compiled loops where they
-can run (CPU tensors, no gradient of the depth or the intrinsics, ``unrolled.py`` beside this file)
-and the reference elsewhere; second derivatives need ``"reference"``. Both solve the 6×6 system and
-update the pose in float64, and round each pose to the features' dtype.
+**Two backends** (``backend`` of :func:`align`): ``"reference"``, :func:`reference_iterations`, these
+equations as tensor operations under autograd (what a reader copies, and what every other path is
+tested against); ``"compiled"``, the same arithmetic as numba loops with an analytic backward pass
+(tcref's ``unrolled.py``, imported at its first use); ``"auto"``, the compiled loops where they can run
+(CPU tensors, no gradient of the depth or the intrinsics, ``unrolled.py`` beside this file), else the
+reference. Second derivatives need ``"reference"``.
 
-**Inputs from outside tcref** (both backends). The query may have another size than the reference
-(valid means inside the *query*). Depth that is not finite (holes of a stereo or a depth sensor) is
-invalid, like 0. A pair whose features, saliency or ``T_init`` are not all finite has every iterate
-NaN, its flag; the batch's other pairs are unaffected. ``K`` must be a pinhole matrix
+**Precision and inputs from outside tcref** (both backends). A registration runs in the features'
+dtype but at least float32, with ``torch.autocast`` off: float16 or bfloat16 features (what autocast
+gives) would overflow and round every pose, so they are registered in float32 and give float32
+poses. The 6×6 solve and the pose update are float64, each pose rounded to that dtype. The query
+may have another size than the reference (valid means inside the *query*); depth that is not finite
+is invalid, like 0; a pair whose features, saliency or ``T_init`` are not all finite has every
+iterate NaN, its flag (the batch's other pairs unaffected); ``K`` must be a pinhole matrix
 (``tcref.camera.check_intrinsics``), else a ``ValueError`` names it.
 
 **Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting from the
@@ -85,6 +90,7 @@ last estimate of the coarser one (:func:`align_pyramid`). The guard (``tcref.gua
 starts (``tcref.starts``) are not the paper's and live outside this file.
 """
 
+import contextlib
 import importlib
 import importlib.util
 
@@ -113,6 +119,7 @@ def image_pyramid(image, levels=4):
         list of ``levels`` tensors ``(B, C, H // 2^l, W // 2^l)``, finest first.
     """
     check_image(image, "image")
+    _check_levels(levels)
     pyramid = [image]
     for _ in range(levels - 1):
         pyramid.append(F.avg_pool2d(pyramid[-1], 2))
@@ -133,6 +140,7 @@ def depth_pyramid(depth, levels=4):
         list of ``levels`` tensors ``(B, 1, H // 2^l, W // 2^l)``, finest first (NaN and inf made 0).
     """
     check_image(depth, "depth", channels=1)
+    _check_levels(levels)
     pyramid = [camera.valid_depth(depth)]
     for _ in range(levels - 1):
         valid = (pyramid[-1] > 0).to(depth.dtype)
@@ -140,6 +148,11 @@ def depth_pyramid(depth, levels=4):
         count = F.avg_pool2d(valid, 2)  # (B, 1, H/2, W/2) valid fraction
         pyramid.append(torch.where(count > 0, total / count.clamp(min=0.25), 0.0))
     return pyramid
+
+
+def _check_levels(levels):
+    if not (isinstance(levels, int) and levels >= 1):
+        raise ValueError(f"levels: expected an int >= 1 (the input is level 0), got {levels!r}")
 
 
 def reference_jacobian(F_r, D_r, K_r):
@@ -220,8 +233,9 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
 
 def check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
     """Validate one level's shapes (``ValueError`` naming the argument), fill in unit saliency and the identity
-    ``T_init``, cast to ``F_r``'s dtype and device: ``F_q, S_r, S_q, D_r, K_r, K_q, T_init``. The values of ``K`` and
-    ``D_r`` are :func:`align`'s to check (``tcref.camera.check_intrinsics``, ``tcref.camera.valid_depth``)."""
+    ``T_init``, cast to ``F_r``'s device and dtype, at least float32 (half-precision features, as ``torch.autocast``
+    gives, overflow and round the registration): ``F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init``, :func:`align`'s order. The values of ``K``
+    and ``D_r`` are :func:`align`'s to check (``tcref.camera.check_intrinsics``, ``tcref.camera.valid_depth``)."""
     check_image(F_r, "F_r")
     check_image(F_q, "F_q", channels=F_r.shape[1])
     B = F_r.shape[0]
@@ -241,8 +255,13 @@ def check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
     for name, x in (("S_r", S_r), ("D_r", D_r), ("K_r", K_r), ("F_q", F_q), ("S_q", S_q),
                     ("K_q", K_q), ("T_init", T_init)):
         check_batch("F_r", F_r, name, x)
-    cast = dict(dtype=F_r.dtype, device=F_r.device)
-    return tuple(x.to(**cast) for x in (F_q, S_r, S_q, D_r, K_r, K_q, T_init))
+    cast = dict(dtype=torch.promote_types(F_r.dtype, torch.float32), device=F_r.device)
+    return tuple(x.to(**cast) for x in (F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init))
+
+
+def _full_precision(device):
+    """A context with ``torch.autocast`` off on ``device``, whose matrix products it would run in float16 or bfloat16."""
+    return torch.autocast(device.type, enabled=False) if device.type in ("cpu", "cuda") else contextlib.nullcontext()
 
 
 def _compiled_backend():
@@ -329,6 +348,9 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
     for name, x in (("F_q", F_q), ("S_r", S_r), ("S_q", S_q), ("iterations", iterations)):
         if len(x) != levels:
             raise ValueError(f"{name}: expected {levels} levels like F_r, got {len(x)}")
+    if not levels or min(iterations) < 0:
+        raise ValueError(f"F_r, iterations: expected at least one level, and a count >= 0 per level, got "
+                         f"{levels} levels, iterations {tuple(iterations)}")
     if guard is not None and not callable(guard):
         raise ValueError(f"guard: expected None or a function guard(finer, start, end, gamma) such as "
                          f"tcref.guard.cost_guard, got {guard!r}")
@@ -339,10 +361,13 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
         if depths[level].shape[-2:] != F_r[level].shape[-2:]:
             raise ValueError(f"F_r[{level}]: expected size {tuple(depths[level].shape[-2:])} "
                              f"(D_r halved {level} times), got {tuple(F_r[level].shape[-2:])}")
-        F_q_l, S_r_l, S_q_l, D_l, K_r_l, K_q_l, T_start = check_inputs(
+        if min(F_r[level].shape[-2:]) < 2:
+            raise ValueError(f"F_r[{level}]: expected at least 2×2 pixels (the image gradient takes two), got "
+                             f"{tuple(F_r[level].shape[-2:])}; use fewer levels or larger images")
+        *level_inputs, T_start = check_inputs(
             F_r[level], S_r[level], depths[level], camera.scale_intrinsics(K_r, level), F_q[level], S_q[level],
             camera.scale_intrinsics(K_q, level), T_init)  # T_start: the checked T_init, of the coarsest level last
-        inputs.append([F_r[level], S_r_l, D_l, K_r_l, F_q_l, S_q_l, K_q_l])
+        inputs.append(level_inputs)
     finite = finite_batch(*(x for level in inputs for x in (level[0], level[1], level[4], level[5])), T_start)  # (B,)
     if not finite.all():  # run those pairs on zeros, so that every number and gradient stays finite; flag them last
         for level in inputs:
@@ -350,14 +375,15 @@ def align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=(16
                                                       for i in (0, 1, 4, 5))
         T_start = torch.where(finite[:, None, None], T_start, torch.eye(4).to(T_start))
     iterates = []
-    for level in reversed(range(levels)):
-        start = iterates[-1] if iterates else T_start
-        steps = _iterate(*inputs[level], start, iterations[levels - 1 - level], gamma, backend)
-        if guard is not None and level > 0 and steps:
-            with torch.no_grad():
-                keep = guard(tuple(inputs[level - 1]), start, steps[-1], gamma)  # (B,)
-            steps = [torch.where(keep[:, None, None], T, start.to(T.dtype)) for T in steps]
-        iterates += steps
+    with _full_precision(T_start.device):
+        for level in reversed(range(levels)):
+            start = iterates[-1] if iterates else T_start
+            steps = _iterate(*inputs[level], start, iterations[levels - 1 - level], gamma, backend)
+            if guard is not None and level > 0 and steps:
+                with torch.no_grad():
+                    keep = guard(tuple(inputs[level - 1]), start, steps[-1], gamma)  # (B,)
+                steps = [torch.where(keep[:, None, None], T, start.to(T.dtype)) for T in steps]
+            iterates += steps
     return iterates if finite.all() else [torch.where(finite[:, None, None], T, torch.nan) for T in iterates]
 
 
@@ -382,13 +408,14 @@ def photometric_error(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma=GAMMA):
 
 def photometric_terms(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r, gamma):
     """:func:`photometric_error`'s cost, residual and weight, and the valid mask ``(B, 1, H, W)`` they used."""
-    F_q, S_r, S_q, D_r, K_r, K_q, T_q_r = check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r)
+    F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r = check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_q_r)
     camera.check_intrinsics(K_r=K_r, K_q=K_q)
     D_r = camera.valid_depth(D_r)
     C = F_r.shape[1]
-    uv, valid = warp.warp_coords(D_r, K_r, K_q, T_q_r, query_size=F_q.shape[-2:])  # (B, H, W, 2), (B, 1, H, W)
-    sampled = warp.sample(torch.cat([F_q, S_q], 1), uv)  # (B, C+1, H, W)
-    residual = torch.where(valid, sampled[:, :C] - F_r, 0.0)  # (B, C, H, W)
-    cost, weight = huber(residual, gamma)  # (B, 1, H, W) each
-    saliency = torch.where(valid, S_r * sampled[:, C:], 0.0)  # (B, 1, H, W)
+    with _full_precision(F_r.device):
+        uv, valid = warp.warp_coords(D_r, K_r, K_q, T_q_r, query_size=F_q.shape[-2:])  # (B, H, W, 2), (B, 1, H, W)
+        sampled = warp.sample(torch.cat([F_q, S_q], 1), uv)  # (B, C+1, H, W)
+        residual = torch.where(valid, sampled[:, :C] - F_r, 0.0)  # (B, C, H, W)
+        cost, weight = huber(residual, gamma)  # (B, 1, H, W) each
+        saliency = torch.where(valid, S_r * sampled[:, C:], 0.0)  # (B, 1, H, W)
     return (saliency * cost).sum((1, 2, 3)), residual, saliency * weight, valid

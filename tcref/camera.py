@@ -1,3 +1,7 @@
+# SPDX-License-Identifier: MIT
+# Copyright (c) 2026 The tcref authors. Keep this notice, and tcref's LICENSE file, with any copy.
+# One of tcref's copy set (tcref.COPY_SET): it imports only torch and the seven other files. The modules
+# its docstrings name beyond those (tcref.guard, tcref.starts, tcref.unrolled, tcref.compiled, tests/) are tcref's.
 r"""The pinhole camera: projection, backprojection, intrinsics per pyramid level.
 
 Conventions:

@@ -1,3 +1,7 @@
+# SPDX-License-Identifier: MIT
+# Copyright (c) 2026 The tcref authors. Keep this notice, and tcref's LICENSE file, with any copy.
+# One of tcref's copy set (tcref.COPY_SET): it imports only torch and the seven other files. The modules
+# its docstrings name beyond those (tcref.guard, tcref.starts, tcref.unrolled, tcref.compiled, tests/) are tcref's.
 """Argument checks shared by the numerical modules.
 
 Every public function of tcref validates the tensors a user hands it and raises a

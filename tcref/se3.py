@@ -1,3 +1,7 @@
+# SPDX-License-Identifier: MIT
+# Copyright (c) 2026 The tcref authors. Keep this notice, and tcref's LICENSE file, with any copy.
+# One of tcref's copy set (tcref.COPY_SET): it imports only torch and the seven other files. The modules
+# its docstrings name beyond those (tcref.guard, tcref.starts, tcref.unrolled, tcref.compiled, tests/) are tcref's.
 r"""The rigid-body groups SO(3) and SE(3): hat, vee, exp, log, inverse, action, adjoint.
 
 Conventions (used everywhere in tcref):
@@ -36,7 +40,7 @@ from .checks import check_tensor
 
 # Below these angles (radians) the Taylor series (to theta^6) replace the closed forms.
 # There the series' truncation error (~theta^8 / 9!) is far below the cancellation
-# error of the closed form (~eps / theta^2); see tests/test_se3.py for the sweep.
+# error of the closed form (~eps / theta^2); see tcref's tests/test_se3.py for the sweep.
 _SMALL_ANGLE = {torch.float64: 0.05, torch.float32: 0.5, torch.float16: 0.5, torch.bfloat16: 0.5}
 # so3_log needs the series only to avoid 0/0: theta/sin(theta) is well conditioned.
 _LOG_SMALL_ANGLE = 1e-2

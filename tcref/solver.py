@@ -1,11 +1,15 @@
+# SPDX-License-Identifier: MIT
+# Copyright (c) 2026 The tcref authors. Keep this notice, and tcref's LICENSE file, with any copy.
+# One of tcref's copy set (tcref.COPY_SET): it imports only torch and the seven other files. The modules
+# its docstrings name beyond those (tcref.guard, tcref.starts, tcref.unrolled, tcref.compiled, tests/) are tcref's.
 r"""The step of a Gauss-Newton iteration from its 6×6 system: the safe solve and the step limit.
 
 ``tcref.align`` derives the iteration (module docstring) and runs it; this module holds the
 two deviations from the paper's pure Gauss-Newton that make every step finite and bounded:
 the damped solve of :math:`H \delta = g` (:func:`solve`, for empty, rank-deficient and
 non-finite systems) and the trust region that shortens a step no linearisation can justify
-(:func:`limit_step`, with the metric of :func:`step_metric`). The compiled backend
-(``tcref.compiled.update``) runs the same arithmetic, with these constants as arguments.
+(:func:`limit_step`, with the metric of :func:`step_metric`). The compiled backend (tcref's
+``compiled/update.py``) runs the same arithmetic, with these constants as arguments.
 Shapes: ``B`` batch, ``N = H W`` reference pixels (row-major).
 """
 
@@ -25,8 +29,10 @@ def solve(H, g, damping=DAMPING):
     moves only the observable directions: :math:`g` lies in the range of :math:`H`). An
     empty system (:math:`\mathrm{tr}(H) = 0`: no weight, no texture, no valid depth, hence
     :math:`g = 0`) gives :math:`\delta = 0` with zero gradient (the derivative of an empty
-    system's step is undefined), and a step that is not finite (from a non-finite
-    :math:`H` or :math:`g`) is replaced by :math:`\delta = 0`. Differentiable; never raises.
+    system's step is undefined), and so does a system with a value that is not finite (an :math:`H`
+    summed past the dtype's range): it is replaced before the solve, so that the backward pass never
+    multiplies a zero gradient by it. A step that is still not finite is replaced by
+    :math:`\delta = 0`. Differentiable; never raises.
 
     Args:
         H: ``(B, 6, 6)`` symmetric positive semi-definite.
@@ -38,10 +44,10 @@ def solve(H, g, damping=DAMPING):
     """
     eye = torch.eye(6, dtype=H.dtype, device=H.device)
     trace = H.diagonal(dim1=1, dim2=2).sum(1, keepdim=True)  # (B, 1)
-    filled = trace > 0  # (B, 1): False for empty systems, and for a NaN trace
-    # The "double where": an empty system solves I delta = 0, with zero gradient.
-    H = torch.where(filled[..., None], torch.addcmul(H, trace[..., None], eye, value=damping / 6), eye)
-    delta = torch.linalg.solve_ex(H, g * filled)[0]  # (B, 6); never raises
+    usable = (trace > 0) & torch.isfinite(torch.cat([H.flatten(1), g], 1)).all(1, keepdim=True)  # (B, 1)
+    # The "double where": an empty or non-finite system solves I delta = 0, with zero gradient.
+    H = torch.where(usable[..., None], torch.addcmul(H, trace[..., None], eye, value=damping / 6), eye)
+    delta = torch.linalg.solve_ex(H, torch.where(usable, g, 0.0))[0]  # (B, 6); never raises
     return torch.where(torch.isfinite(delta.sum(1, keepdim=True)), delta, 0.0)
 
 

@@ -193,6 +193,49 @@ def test_a_nearly_textureless_system_takes_a_bounded_step(backend):
     assert torch.allclose(rms, torch.full_like(rms, solver.MAX_STEP * 160), rtol=1e-6)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_system_summed_past_float32_gives_finite_poses_and_gradients(backend):
+    """Features of 4e17 at the true pose (weights 1): every J_u^T J_u fits in float32, their sum H did not."""
+    scene = analytic_scene(batch=1, T_q_r=offsets(1, 0.05, 0.5, seed=12), dtype=torch.float32, seed=11)
+    F_r, F_q = ((4e17 * scene[k]).requires_grad_(True) for k in ("F_r", "F_q"))
+    T = align.align(F_r, None, scene["D_r"], scene["K"], F_q, None, scene["K"], T_init=scene["T_q_r"].float(),
+                    iterations=2, backend=backend)[-1]
+    T.sum().backward()
+    assert torch.isfinite(T).all() and torch.isfinite(F_r.grad).all() and torch.isfinite(F_q.grad).all()
+
+
+# ---------------------------------------------------------------- precision
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_features_are_registered_in_float32(dtype, backend):
+    """float16 features gave NaN poses (1/MIN_DEPTH and H overflowed) and bfloat16 ones rounded every pose
+    (millimetres): they are registered in float32, exactly as the same values given in float32."""
+    T_true = offsets(2, 0.2, 2.0, seed=40)
+    scene = analytic_scene(batch=2, T_q_r=T_true, dtype=torch.float32, seed=41)
+    F_r, _, D_r, K, F_q, _, _ = pyramid_args(scene)
+    S_r, S_q = ([torch.full_like(x[:, :1], 0.9) for x in F] for F in (F_r, F_q))
+    half = [[x.to(dtype) for x in maps] for maps in (F_r, S_r, F_q, S_q)]
+    rounded = [[x.float() for x in maps] for maps in half]
+    T_half = align.align_pyramid(half[0], half[1], D_r, K, half[2], half[3], K, backend=backend)
+    T_rounded = align.align_pyramid(rounded[0], rounded[1], D_r, K, rounded[2], rounded[3], K, backend=backend)
+    assert T_half[-1].dtype == torch.float32 and torch.equal(torch.stack(T_half), torch.stack(T_rounded))
+    t_m, r_deg = errors(T_half[-1].double(), T_true)
+    assert (t_m < 1e-3).all() and (r_deg < 0.05).all()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_autocast_does_not_reach_the_registration(backend):
+    """``torch.autocast`` would run the solver's matrix products in bfloat16 (4 mm on a bundled pair): the
+    registration and its cost are computed with it off, the same as without it."""
+    scene = analytic_scene(batch=2, T_q_r=offsets(2, 0.2, 2.0, seed=42), dtype=torch.float32, seed=43)
+    plain = torch.stack(align.align_pyramid(*pyramid_args(scene), backend=backend))
+    cost = align.photometric_error(*level_args(scene), T_q_r=plain[-1])[0]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert torch.equal(torch.stack(align.align_pyramid(*pyramid_args(scene), backend=backend)), plain)
+        assert torch.equal(align.photometric_error(*level_args(scene), T_q_r=plain[-1])[0], cost)
+
+
 # ---------------------------------------------------------------- the Jacobian
 
 def test_reference_jacobian_against_autograd():
@@ -306,3 +349,15 @@ def test_argument_errors_name_the_argument():
         F_r, _, D_r, K, F_q, _, _ = pyramid_args(scene)
         F_r[1] = F_r[1][..., :-1]
         align.align_pyramid(F_r, None, D_r, K, F_q, None, K)
+
+
+def test_counts_levels_and_sizes_that_cannot_serve_name_the_argument():
+    scene = analytic_scene(batch=1)
+    with pytest.raises(ValueError, match=r"iterations \(-3,\)"):
+        align.align(*level_args(scene), iterations=-3)
+    for pyramid in (align.image_pyramid, align.depth_pyramid):
+        with pytest.raises(ValueError, match="levels: expected an int >= 1"):
+            pyramid(scene["D_r"], levels=0)
+    small = {name: x[..., :8, :12] if x.dim() == 4 else x for name, x in scene.items()}  # level 3: 1×1 pixels
+    with pytest.raises(ValueError, match=r"F_r\[3\]: expected at least 2×2 pixels .* got \(1, 1\)"):
+        align.align_pyramid(*pyramid_args(small))

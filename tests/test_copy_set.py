@@ -1,11 +1,13 @@
 """The copy set: the paper's method as files a researcher copies into their own code, as they are.
 
 ``tcref.COPY_SET`` lists them (README.md, "Copying the method"). Copied alone into an empty folder,
-they must import with ``tcref`` unimportable, load no numba, and register a bundled pair exactly as
-the package does.
+they must import with ``tcref`` unimportable, load no numba, register a bundled pair exactly as
+the package does (and within 1 mm of it from float16 and bfloat16 features), take the losses' poses by
+name only, and carry the licence.
 """
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -31,8 +33,21 @@ torch.set_num_threads(1)
 from mine import align, losses
 inputs = torch.load("inputs.pt")
 T = align.align_pyramid(*inputs["args"])[-1]
+F_r, S_r, D_r, K_r, F_q, S_q, K_q = inputs["args"]
+half = {}  # the features and saliency in half precision, as torch.autocast on a GPU gives them
+for dtype in (torch.float16, torch.bfloat16):
+    F_r, S_r, F_q, S_q = ([x.to(dtype) for x in maps] for maps in inputs["args"][0:2] + inputs["args"][4:6])
+    half[str(dtype)] = align.align_pyramid(F_r, S_r, D_r, K_r, F_q, S_q, K_q)[-1]
 loss = losses.transform_consistency_loss(T_q_r0=T.double(), T_q_r1=T.double(), T_r0_r1=torch.eye(4).double()[None])
-torch.save({"T": T, "loss": loss, "numba": "numba" in sys.modules}, "out.pt")
+total = losses.total_loss(T_r0_r1=torch.eye(4).double()[None], iterates_q_r0=[T.double()], iterates_q_r1=[T.double()],
+                          iterates_r1_r0=[torch.eye(4).double()[None]])["total"]
+try:
+    losses.total_loss(torch.eye(4)[None], [T], [T], [T])
+    positional = "accepted"
+except TypeError:
+    positional = "refused"
+torch.save({"T": T, "half": half, "loss": loss, "total": total, "positional": positional,
+            "numba": "numba" in sys.modules}, "out.pt")
 """
 
 
@@ -47,8 +62,21 @@ def test_the_copy_set_imports_only_torch_and_itself():
         for line in (PACKAGE / name).read_text().splitlines():
             if line.startswith(("import ", "from ")):
                 module = line.split()[1]
-                assert module in ("torch", "torch.nn.functional", "math", "functools", "importlib",
+                assert module in ("torch", "torch.nn.functional", "contextlib", "math", "functools", "importlib",
                                   "importlib.util") or module.startswith("."), f"{name}: {line}"
+
+
+def test_each_copied_file_carries_the_licence_and_says_whose_the_other_modules_are():
+    """A copy keeps the notice (README.md: "keeping the copyright notice"), and the modules a docstring names
+    outside the copy set are said to be tcref's, not missing files of the copy."""
+    licence = (Path(tcref.__file__).resolve().parents[1] / "LICENSE").read_text()
+    copyright = next(line for line in licence.splitlines() if line.startswith("Copyright"))
+    for name in tcref.COPY_SET:
+        text = (PACKAGE / name).read_text()
+        header = text[:text.index('"""')]
+        assert header.startswith("# SPDX-License-Identifier: MIT\n# " + copyright), name
+        outside = {m for m in re.findall(r"tcref\.(\w+)", text) if f"{m}.py" not in tcref.COPY_SET and m != "COPY_SET"}
+        assert outside <= set(re.findall(r"tcref\.(\w+)", header)) and "are tcref's" in header, (name, outside)
 
 
 @needs_data
@@ -69,4 +97,6 @@ def test_the_copied_files_register_a_bundled_pair_as_the_package_does(tmp_path):
     assert not out["numba"]
     T = align.align_pyramid(*args, backend="reference")[-1]
     assert torch.allclose(out["T"], T, atol=1e-5) and pose_errors(T, pair["T_q_r"][None])[0].item() < 0.05
-    assert out["loss"].item() < 1e-9
+    for dtype, T_half in out["half"].items():  # registered in float32: within 1 mm of the float32 features' pose
+        assert T_half.dtype == torch.float32 and pose_errors(T_half.double(), T.double())[0].item() < 1e-3, dtype
+    assert out["loss"].item() < 1e-9 and out["total"].item() < 1e-9 and out["positional"] == "refused"

@@ -19,6 +19,18 @@ def test_step_metric_is_the_mean_squared_pixel_motion():
     assert torch.allclose(predicted, measured, rtol=1e-3)
 
 
+def test_a_system_with_an_infinite_sum_has_a_zero_step_and_a_zero_gradient():
+    """The solve of an H that overflowed must not send 0 × NaN back: the system is replaced before it."""
+    A = torch.randn(2, 60, 6, generator=torch.Generator().manual_seed(31))
+    H = (A.transpose(1, 2) @ A).requires_grad_(True)
+    g = torch.randn(2, 6).requires_grad_(True)
+    overflowing = H * torch.tensor([1.0, 1e30])[:, None, None] * 1e10  # the second system: past float32's range
+    delta = solver.solve(overflowing, g)
+    delta.sum().backward()
+    assert torch.equal(delta[1], torch.zeros(6)) and torch.equal(H.grad[1], torch.zeros(6, 6))
+    assert torch.equal(g.grad[1], torch.zeros(6)) and torch.isfinite(H.grad).all() and g.grad[0].abs().sum() > 0
+
+
 def test_solve_never_raises_and_is_zero_for_empty_or_non_finite_systems():
     H = torch.zeros(3, 6, 6, dtype=torch.float64)
     H[2] = float("nan")
