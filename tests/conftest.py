@@ -1,12 +1,13 @@
 """Unit tests run on small tensors, where one thread per pytest worker is fastest (with
 `pytest -n 2` on two cores, two threads each would contend; measured 5-10x slower).
 
-Before the tests, the controller compiles the solver's numba loops (:func:`pytest_configure`, where
-pytest does not capture output, so that the line ``tcref.compiled.jit`` prints on compiling shows):
-under pytest-xdist always, since workers that compiled them at the same time would write the same
-cache files (``tcref/compiled/__pycache__``) concurrently, and with a warm cache this loads in about a
-second; in a single process only when the cache holds no code yet (a fresh clone, an edited loop), so
-that the first test that needs them does not sit silent. Where numba's cache is off
+Under pytest-xdist the controller compiles the solver's numba loops before the workers start
+(:func:`pytest_configure`, where pytest does not capture output, so that the line ``tcref.compiled.jit``
+prints on compiling shows), since workers that compiled them at the same time would write the same cache
+files (``tcref/compiled/__pycache__``) concurrently; with a warm cache this loads in about a second. In a
+single process nothing is compiled ahead: each kind of loop (float32 or float64, forward or backward)
+compiles at the first test that needs it, inside the time pytest reports, and a line says so when the
+cache holds no code yet (a fresh clone, an edited loop). Where numba's cache is off
 (``tcref.compiled.jit.CACHE_OFF``) every process compiles its own, and nothing is done here.
 """
 
@@ -20,7 +21,12 @@ def pytest_configure(config):
         return  # an xdist worker: the controller has compiled the loops
     from tcref.compiled import jit
 
-    if jit.CACHE_OFF is not None or not (config.getoption("numprocesses", None) or jit.cache_is_empty()):
+    if jit.CACHE_OFF is not None:
+        return
+    if not config.getoption("numprocesses", None):
+        if jit.cache_is_empty():
+            print(f"tcref: the first tests that need the solver's loops compile them (numba, once: {jit.COST}; "
+                  f"counted in the time pytest reports)")
         return
     from tcref import align
     from tcref.bench import analytic_scene

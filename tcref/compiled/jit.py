@@ -78,8 +78,11 @@ def cache_is_empty():
 
 
 ANNOUNCE = CACHE_OFF is not None or cache_is_empty()  # decided at import, before this process compiles anything
+# Measured (tcref/compiled/README.md): each kind of loop compiles at its first use, a float32 forward pass in
+# about 20 s of one core, its backward pass and each pass in float64 in about 15 s more each.
+COST = "about 20 s for a first registration, about 15 s more for a backward pass or float64"
 ANNOUNCEMENT = "tcref: compiling the solver's loops (numba, " + (
-    "about a minute, once)" if CACHE_OFF is None else f"about a minute; not cached: {CACHE_OFF})")
+    f"once: {COST})" if CACHE_OFF is None else f"{COST}; not cached: {CACHE_OFF})")
 
 
 class Announcer(event.Listener):

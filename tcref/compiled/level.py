@@ -88,6 +88,15 @@ Iteration = namedtuple("Iteration", [  # per reference pixel, rewritten every it
 
 
 @jit
+def copy(a, out):
+    """``out[...] = a`` for arrays of one shape (1-d or 2-d), cast to ``out``'s dtype: a loop, where numba's array
+    assignment compiles a general broadcast for every call site (seconds each, ``tcref/compiled/README.md``)."""
+    flat, source = out.reshape(-1), a.reshape(-1)
+    for i in range(flat.shape[0]):
+        flat[i] = source[i]
+
+
+@jit
 def allocate(N, C, dtype):
     """The per-pixel arrays of one batch element: :class:`Constants` in the inputs' dtype and an
     :class:`Iteration`."""
@@ -127,10 +136,12 @@ def level_forward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, settings, iterates,
     K, B = iterates.shape[0], iterates.shape[1]
     H, W, C, H_q, W_q = F_r.shape[1], F_r.shape[2], F_r.shape[3], F_q.shape[1], F_q.shape[2]
     c, it = allocate(H * W, C, F_r.dtype)
+    T_next = np.empty((4, 4))
     for b in range(B):
         F, query, saliency = F_r[b].reshape(H * W, C), F_q[b].reshape(H_q * W_q, C), S_q[b, 0].reshape(H_q * W_q)
-        metrics[b] = constants(F, S_r, D_r, K_r, b, settings.min_depth, c.gradient, c.G, c.points, c.J_pixel, c.A,
-                               c.S)
+        level_metric = constants(F, S_r, D_r, K_r, b, settings.min_depth, c.gradient, c.G, c.points, c.J_pixel, c.A,
+                                 c.S)
+        copy(level_metric, metrics[b])
         metric = metrics[b].astype(np.float64)  # as stored, as the backward reads it
         for k in range(K):
             T = T_init if k == 0 else iterates[k - 1]
@@ -140,9 +151,12 @@ def level_forward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, settings, iterates,
             for m in range(21):
                 Hs[k, b, UPPER[m, 0], UPPER[m, 1]] = H_k[m]
                 Hs[k, b, UPPER[m, 1], UPPER[m, 0]] = H_k[m]
-            gs[k, b] = matvec(c.J_pixel[0], it.weighted[0]) + matvec(c.J_pixel[1], it.weighted[1])
-            update(T[b], Hs[k, b].astype(np.float64), gs[k, b].astype(np.float64), metric, settings.max_step,
-                   settings.damping, settings.small_angle, iterates[k, b])
+            g_x, g_y = matvec(c.J_pixel[0], it.weighted[0]), matvec(c.J_pixel[1], it.weighted[1])
+            for i in range(6):
+                gs[k, b, i] = g_x[i] + g_y[i]
+            update(T[b].astype(np.float64), Hs[k, b].astype(np.float64), gs[k, b].astype(np.float64), metric,
+                   settings.max_step, settings.damping, settings.small_angle, T_next)
+            copy(T_next, iterates[k, b])  # rounded to the dtype
 
 
 @jit
@@ -175,8 +189,8 @@ def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, settings, iterates
         for k in range(K - 1, -1, -1):
             T = T_init if k == 0 else iterates[k - 1]
             # (d_iterate_k + d_T) @ jacobian_k: the gradients of T_k, H_k and g_k.
-            update(T[b], Hs[k, b].astype(np.float64), gs[k, b].astype(np.float64), metric, settings.max_step,
-                   settings.damping, settings.small_angle, T_next, jacobian)
+            update(T[b].astype(np.float64), Hs[k, b].astype(np.float64), gs[k, b].astype(np.float64), metric,
+                   settings.max_step, settings.damping, settings.small_angle, T_next, jacobian)
             d_inputs[:] = 0.0
             for i in range(16):
                 d_out = d_iterates[k, b, i // 4, i % 4] + d_T[b, i // 4, i % 4]
@@ -187,11 +201,13 @@ def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, settings, iterates
             for m in range(21):  # H is symmetric: an entry of A_u feeds (i, j) and (j, i)
                 i, j = UPPER[m, 0], UPPER[m, 1]
                 d_H_k[k, m] = d_inputs[16 + 6 * i + j] + (d_inputs[16 + 6 * j + i] if i != j else 0.0)
-            d_g[:] = d_inputs[52:58]
+            for i in range(6):
+                d_g[i] = d_inputs[52 + i]
             # the forward pass of iteration k again, then its chain rule
             iteration_forward(F, query, saliency, H_q, W_q, pose_matrix(K_q, T, b), c, it, settings, r)
-            w_k[k] = it.w
-            J_d_g[0], J_d_g[1] = vecmat(d_g, c.J_pixel[0]), vecmat(d_g, c.J_pixel[1])
+            copy(it.w, w_k[k])
+            copy(vecmat(d_g, c.J_pixel[0]), J_d_g[0])
+            copy(vecmat(d_g, c.J_pixel[1]), J_d_g[1])
             weigh_backward(c.S, it.S_q, it.squared, it.projected, it.w, settings.gamma, vecmat(d_H_k[k], c.A), J_d_g,
                            d_S, d_S_q_u, d_projected, d_robust)
             sample_backward(c.gradient, query, saliency, it.u, H_q, W_q, it.corner, it.step, it.weights, it.valid, r,
@@ -202,7 +218,10 @@ def level_backward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, settings, iterates
                     for m in range(3):
                         d_T[b, i, j] += K_q[b, m, i] * d_M[m, j]
         # d A_u = sum_k w_u,k d_H_k, then the constants' chain rule
-        d_H_T = np.ascontiguousarray(d_H_k.T)  # (21, K)
+        d_H_T = np.empty((21, K), dtype)
         for m in range(21):
-            d_A[m] = vecmat(d_H_T[m], w_k)
+            for k in range(K):
+                d_H_T[m, k] = d_H_k[k, m]
+        for m in range(21):
+            copy(vecmat(d_H_T[m], w_k), d_A[m])
         constants_backward(c.J_pixel, c.gradient, d_A, d_gradient, d_S, D_r, b, d_F, d_S_r)

@@ -18,6 +18,18 @@ from tcref.compiled.jit import jit
 
 
 @jit
+def product(A, B):
+    """``A @ B`` for small float64 matrices, as a plain loop: numba's ``@`` calls BLAS, and the code it generates
+    for that took most of this module's compile time (``tcref/compiled/README.md``)."""
+    out = np.zeros((A.shape[0], B.shape[1]))
+    for i in range(A.shape[0]):
+        for k in range(A.shape[1]):
+            for j in range(B.shape[1]):
+                out[i, j] += A[i, k] * B[k, j]
+    return out
+
+
+@jit
 def eliminate(A, X):
     """``A^{-1} X`` ``(6, m)`` for ``A`` ``(6, 6)``, ``X`` ``(6, m)`` (float64): Gaussian elimination with
     partial pivoting, each column of ``X`` as LAPACK's ``getrf`` + ``getrs`` would (inputs not changed)."""
@@ -61,16 +73,21 @@ def solve(H, g, damping, with_inverse):
     for i in range(6):
         A[i, i] += damping / 6 * trace
     X = np.zeros((6, 7 if with_inverse else 1))  # g, then the identity
-    X[:, 0] = g
-    if with_inverse:
-        for i in range(6):
+    for i in range(6):
+        X[i, 0] = g[i]
+        if with_inverse:
             X[i, 1 + i] = 1.0
     Y = eliminate(A, X)
-    if not np.isfinite(Y[:, 0].sum()):
+    total = 0.0
+    for i in range(6):
+        total += Y[i, 0]
+    if not np.isfinite(total):
         return delta, False, inverse
-    delta[:] = Y[:, 0]
-    if with_inverse:
-        inverse[:] = Y[:, 1:]
+    for i in range(6):
+        delta[i] = Y[i, 0]
+        if with_inverse:
+            for j in range(6):
+                inverse[i, j] = Y[i, 1 + j]
     return delta, True, inverse
 
 
@@ -128,27 +145,34 @@ def limited_step(H, g, metric, max_step, damping, with_jacobian):
     scale = 1 / math.sqrt(max(ratio, 1.0))
     jacobian = np.zeros((6, 42))
     if with_jacobian and differentiable:
-        d_delta = scale * np.eye(6)  # d delta / d delta_0
+        d_delta = np.zeros((6, 6))  # d delta / d delta_0
+        for i in range(6):
+            d_delta[i, i] = scale
         if ratio >= 1.0:  # the clamp passes its gradient at equality, as torch's
-            d_scale = -0.5 * ratio ** -1.5 / (max_step * max_step) * ((metric + metric.T) @ delta)  # (6,)
+            d_scale = product(metric + metric.T, delta.reshape(6, 1))  # (6, 1), times the factor below
             for i in range(6):
                 for j in range(6):
-                    d_delta[i, j] += delta[i] * d_scale[j]
-        d_g = d_delta @ inverse  # (6, 6)
-        damped = damping / 6 * (d_g @ delta)  # (6,)
-        for i in range(6):
-            for j in range(6):
-                jacobian[:, 6 * i + j] = -d_g[:, i] * delta[j]
-            jacobian[:, 7 * i] -= damped
-        jacobian[:, 36:] = d_g
-    return delta * scale, jacobian
+                    d_delta[i, j] += delta[i] * (-0.5 * ratio ** -1.5 / (max_step * max_step) * d_scale[j, 0])
+        d_g = product(d_delta, inverse)  # (6, 6)
+        damped = product(d_g, delta.reshape(6, 1))  # (6, 1), times damping / 6
+        for r in range(6):
+            for i in range(6):
+                for j in range(6):
+                    jacobian[r, 6 * i + j] = -d_g[r, i] * delta[j]
+                jacobian[r, 7 * i] -= damping / 6 * damped[r, 0]
+                jacobian[r, 36 + i] = d_g[r, i]
+    step = np.empty(6)
+    for i in range(6):
+        step[i] = delta[i] * scale
+    return step, jacobian
 
 
 @jit
 def update(T, H, g, metric, max_step, damping, small_angle, T_next, jacobian=None):
     r"""One pose's step, ``T_next = T exp(-limit_step(solve(H, g)))`` (``tcref.solver``), float64.
 
-    ``T`` ``(4, 4)``, ``H`` ``(6, 6)``, ``g`` ``(6,)``, ``metric`` ``(6, 6)`` and ``max_step`` (pixels) of
+    ``T`` ``(4, 4)`` (float64, as every argument: one compiled specialisation), ``H`` ``(6, 6)``, ``g`` ``(6,)``,
+    ``metric`` ``(6, 6)`` and ``max_step`` (pixels) of
     ``limit_step``, ``damping`` of ``solve``, ``small_angle`` of :func:`exp_coefficients`; ``T_next``
     ``(4, 4)`` is written. If ``jacobian`` ``(16, 58)`` is given, it is written too: the
     derivatives of the 16 entries of ``T_next`` (row-major) with respect to those of ``T``, ``H``
@@ -158,13 +182,18 @@ def update(T, H, g, metric, max_step, damping, small_angle, T_next, jacobian=Non
     :math:`\theta^2`.
     """
     delta, d_delta = limited_step(H, g, metric, max_step, damping, jacobian is not None)
-    xi = -delta
+    xi = np.empty(6)
+    for i in range(6):
+        xi[i] = -delta[i]
     theta_sq = xi[3] * xi[3] + xi[4] * xi[4] + xi[5] * xi[5]
     B, C, d_B, d_C = exp_coefficients(theta_sq, small_angle)
     X = hat(xi)
-    X2 = X @ X
-    X3 = X2 @ X
-    E = np.eye(4) + X + B * X2 + C * X3  # exp(X) = I + X + B X^2 + C X^3 (tcref.se3.exp)
+    X2 = product(X, X)
+    X3 = product(X2, X)
+    E = np.empty((4, 4))  # exp(X) = I + X + B X^2 + C X^3 (tcref.se3.exp)
+    for i in range(4):
+        for j in range(4):
+            E[i, j] = ((1.0 if i == j else 0.0) + X[i, j]) + B * X2[i, j] + C * X3[i, j]
     for i in range(4):
         for j in range(4):
             total = 0.0
@@ -178,19 +207,24 @@ def update(T, H, g, metric, max_step, damping, small_angle, T_next, jacobian=Non
         for j in range(4):
             for k in range(4):
                 jacobian[4 * i + j, 4 * i + k] = E[k, j]
-    T64 = np.empty((4, 4))
-    T64[:] = T
     d_T_d_xi = np.zeros((16, 6))
     unit = np.zeros(6)
     for a in range(6):
         unit[:] = 0.0
         unit[a] = 1.0
         G = hat(unit)
-        d_E = G + B * (G @ X + X @ G) + C * (G @ X2 + X @ G @ X + X2 @ G)
-        if a >= 3:  # d theta^2 / d xi_a = 2 xi_a
-            d_E += 2 * xi[a] * (d_B * X2 + d_C * X3)
-        d_E = T64 @ d_E
+        GX, XG, GX2, XGX, X2G = product(G, X), product(X, G), product(G, X2), product(product(X, G), X), product(X2, G)
+        d_E = np.empty((4, 4))
+        for i in range(4):
+            for j in range(4):
+                d_E[i, j] = G[i, j] + B * (GX[i, j] + XG[i, j]) + C * (GX2[i, j] + XGX[i, j] + X2G[i, j])
+                if a >= 3:  # d theta^2 / d xi_a = 2 xi_a
+                    d_E[i, j] += 2 * xi[a] * (d_B * X2[i, j] + d_C * X3[i, j])
+        d_E = product(T, d_E)
         for i in range(4):
             for j in range(4):
                 d_T_d_xi[4 * i + j, a] = d_E[i, j]
-    jacobian[:, 16:] = -(d_T_d_xi @ d_delta)  # xi = -delta
+    d_T_d_delta = product(d_T_d_xi, d_delta)
+    for i in range(16):
+        for j in range(42):
+            jacobian[i, 16 + j] = -d_T_d_delta[i, j]  # xi = -delta
