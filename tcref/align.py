@@ -79,7 +79,9 @@ reference. Second derivatives need ``"reference"``.
 **Precision and inputs from outside tcref** (both backends). A registration runs in the features'
 dtype but at least float32, with ``torch.autocast`` off: float16 or bfloat16 features (what autocast
 gives) would overflow and round every pose, so they are registered in float32 and give float32
-poses. The 6×6 solve and the pose update are float64, each pose rounded to that dtype. The query
+poses. :math:`H` and :math:`g` are summed in float64 (float32 sums of few pixels put percents of
+the step outside the row space of :math:`J`), and the solve and the pose update are float64, each
+pose rounded to the registration's dtype. The query
 may have another size than the reference (valid means inside the *query*); depth that is not finite
 is invalid, like 0; a pair whose features, saliency or ``T_init`` are not all finite has every
 iterate NaN, its flag (the batch's other pairs unaffected); ``K`` must be a pinhole matrix
@@ -194,8 +196,8 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
         \quad H = \sum_u w_u J_u^\top J_u, \quad g = \sum_u w_u J_u^\top r_u,
 
     :math:`\delta` = ``limit_step(solve(H, g))`` (``tcref.solver``) and
-    :math:`T \leftarrow T \exp(-\delta)`, the solve and the update in float64 whatever the dtype
-    (the pose rounded to it). Differentiable by autograd with respect to every input, to any
+    :math:`T \leftarrow T \exp(-\delta)`, the sums, the solve and the update in float64 whatever the
+    dtype (the pose rounded to it). Differentiable by autograd with respect to every input, to any
     order. ``backend="reference"`` of :func:`align`.
 
     Args:
@@ -210,7 +212,7 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
         list of ``iterations`` poses ``(B, 4, 4)``.
     """
     B, C, H, W = F_r.shape
-    J = reference_jacobian(F_r, D_r, K_r)  # (B, N, C, 6)
+    J = reference_jacobian(F_r, D_r, K_r).double()  # (B, N, C, 6), float64 for the sums
     JTJ = J.transpose(2, 3) @ J  # (B, N, 6, 6) J_u^T J_u
     J_rows = J.reshape(B, H * W * C, 6)  # the C rows of every J_u, stacked
     metric = step_metric(warp.J_warp(camera.backproject(D_r, K_r), K_r), D_r).double()  # (B, 6, 6)
@@ -223,9 +225,9 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
         _, weight = huber(residual, gamma)  # (B, 1, H, W)
         w = (S_r * sampled[:, C:] * weight * valid).reshape(B, H * W)  # (B, N) w_u
         r = residual.reshape(B, C, H * W).transpose(1, 2)  # (B, N, C) r_u
-        hessian = torch.einsum("bn,bnkl->bkl", w, JTJ)  # (B, 6, 6) H
-        g = torch.einsum("bm,bmk->bk", (w[..., None] * r).reshape(B, -1), J_rows)  # (B, 6), over the N C rows
-        delta = limit_step(solve(hessian.double(), g.double(), damping), metric, max_step * max(H, W))  # (B, 6)
+        hessian = torch.einsum("bn,bnkl->bkl", w.double(), JTJ)  # (B, 6, 6) H
+        g = torch.einsum("bm,bmk->bk", (w[..., None] * r).reshape(B, -1).double(), J_rows)  # (B, 6), over the N C rows
+        delta = limit_step(solve(hessian, g, damping), metric, max_step * max(H, W))  # (B, 6)
         T = (T.double() @ se3.exp(-delta)).to(F_r.dtype)
         iterates.append(T)
     return iterates
