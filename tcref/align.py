@@ -77,19 +77,17 @@ tested against); ``"compiled"``, the same arithmetic as numba loops with an anal
 reference. Second derivatives need ``"reference"``.
 
 **Precision and inputs from outside tcref** (both backends). A registration runs in the features'
-dtype but at least float32, with ``torch.autocast`` off: float16 or bfloat16 features (what autocast
-gives) would overflow and round every pose, so they are registered in float32 and give float32
-poses. :math:`H` and :math:`g` are summed in float64 (float32 sums of few pixels put percents of
-the step outside the row space of :math:`J`), and the solve and the pose update are float64, each
-pose rounded to the registration's dtype. The query
-may have another size than the reference (valid means inside the *query*); depth that is not finite
-is invalid, like 0; a pair whose features, saliency or ``T_init`` are not all finite has every
-iterate NaN, its flag (the batch's other pairs unaffected); ``K`` must be a pinhole matrix
-(``tcref.camera.check_intrinsics``), else a ``ValueError`` names it.
+dtype, at least float32 (float16 or bfloat16 features, as ``torch.autocast`` gives, would overflow
+and round every pose), with autocast off; :math:`H` and :math:`g` are summed in float64 (float32
+sums of few pixels put percents of a step outside the row space of :math:`J`), the solve and the
+update are float64, and each pose is rounded to the registration's dtype. The query may have
+another size than the reference (valid means inside the *query*); depth that is not finite is
+invalid, like 0; a pair whose features, saliency or ``T_init`` are not all finite has every iterate
+NaN (the batch's other pairs unaffected); ``K`` must be a pinhole matrix, else a ``ValueError``.
 
-**Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each level starting from the
-last estimate of the coarser one (:func:`align_pyramid`). The guard (``tcref.guard``) and several
-starts (``tcref.starts``) are not the paper's and live outside this file.
+**Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each from the last estimate of the
+coarser one (:func:`align_pyramid`); the guard (``tcref.guard``) and several starts (``tcref.starts``)
+are not the paper's.
 """
 
 import contextlib
@@ -235,9 +233,8 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
 
 def check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
     """Validate one level's shapes (``ValueError`` naming the argument), fill in unit saliency and the identity
-    ``T_init``, cast to ``F_r``'s device and dtype, at least float32 (half-precision features, as ``torch.autocast``
-    gives, overflow and round the registration): ``F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init``, :func:`align`'s order. The values of ``K``
-    and ``D_r`` are :func:`align`'s to check (``tcref.camera.check_intrinsics``, ``tcref.camera.valid_depth``)."""
+    ``T_init``, cast to ``F_r``'s device and dtype, at least float32 (module docstring): ``F_r, S_r, D_r, K_r,
+    F_q, S_q, K_q, T_init``. The values of ``K`` and ``D_r`` are :func:`align`'s to check."""
     check_image(F_r, "F_r")
     check_image(F_q, "F_q", channels=F_r.shape[1])
     B = F_r.shape[0]
@@ -262,7 +259,7 @@ def check_inputs(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init):
 
 
 def _full_precision(device):
-    """A context with ``torch.autocast`` off on ``device``, whose matrix products it would run in float16 or bfloat16."""
+    """A context with ``torch.autocast`` off on ``device`` (it would run matrix products in half precision)."""
     return torch.autocast(device.type, enabled=False) if device.type in ("cpu", "cuda") else contextlib.nullcontext()
 
 
@@ -296,11 +293,11 @@ def align(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init=None, iterations=16, gamma=G
             where they can run, module docstring).
 
     Returns:
-        list of ``iterations`` poses ``T_q_r``, each ``(B, 4, 4)``, the k-th after k steps; NaN for a pair
-        whose features, saliency or ``T_init`` are not all finite (module docstring).
+        list of ``iterations`` poses ``T_q_r`` ``(B, 4, 4)``, the k-th after k steps, in the features' dtype but at
+        least float32; NaN for a pair whose features, saliency or ``T_init`` are not all finite (module docstring).
 
     Raises:
-        ValueError: an argument of the wrong shape, or intrinsics with skew (:func:`check_inputs`).
+        ValueError: an argument of the wrong shape or count, or intrinsics with skew.
     """
     return align_pyramid([F_r], None if S_r is None else [S_r], D_r, K_r, [F_q], None if S_q is None else [S_q], K_q,
                          T_init, (iterations,), gamma, backend)  # the pyramid of one level
