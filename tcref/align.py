@@ -78,12 +78,11 @@ reference. Second derivatives need ``"reference"``.
 
 **Precision and inputs from outside tcref** (both backends). A registration runs in the features'
 dtype, at least float32 (float16 or bfloat16 features, as ``torch.autocast`` gives, would overflow
-and round every pose), with autocast off; :math:`H` and :math:`g` are summed in float64 (float32
-sums of few pixels put percents of a step outside the row space of :math:`J`), the solve and the
-update are float64, and each pose is rounded to the registration's dtype. The query may have
-another size than the reference (valid means inside the *query*); depth that is not finite is
-invalid, like 0; a pair whose features, saliency or ``T_init`` are not all finite has every iterate
-NaN (the batch's other pairs unaffected); ``K`` must be a pinhole matrix, else a ``ValueError``.
+and round every pose), with autocast off; the solve and the update are float64, and each pose is
+rounded to the registration's dtype. The query may have another size than the reference (valid
+means inside the *query*); depth that is not finite is invalid, like 0; a pair whose features,
+saliency or ``T_init`` are not all finite has every iterate NaN (the batch's other pairs
+unaffected); ``K`` must be a pinhole matrix, else a ``ValueError``.
 
 **Pyramid** (paper §4): levels 3 → 0 with 16, 12, 8, 4 iterations, each from the last estimate of the
 coarser one (:func:`align_pyramid`); the guard (``tcref.guard``) and several starts (``tcref.starts``)
@@ -194,8 +193,8 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
         \quad H = \sum_u w_u J_u^\top J_u, \quad g = \sum_u w_u J_u^\top r_u,
 
     :math:`\delta` = ``limit_step(solve(H, g))`` (``tcref.solver``) and
-    :math:`T \leftarrow T \exp(-\delta)`, the sums, the solve and the update in float64 whatever the
-    dtype (the pose rounded to it). Differentiable by autograd with respect to every input, to any
+    :math:`T \leftarrow T \exp(-\delta)`, the solve and the update in float64 whatever the dtype
+    (the pose rounded to it). Differentiable by autograd with respect to every input, to any
     order. ``backend="reference"`` of :func:`align`.
 
     Args:
@@ -210,7 +209,7 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
         list of ``iterations`` poses ``(B, 4, 4)``.
     """
     B, C, H, W = F_r.shape
-    J = reference_jacobian(F_r, D_r, K_r).double()  # (B, N, C, 6), float64 for the sums
+    J = reference_jacobian(F_r, D_r, K_r)  # (B, N, C, 6)
     JTJ = J.transpose(2, 3) @ J  # (B, N, 6, 6) J_u^T J_u
     J_rows = J.reshape(B, H * W * C, 6)  # the C rows of every J_u, stacked
     metric = step_metric(warp.J_warp(camera.backproject(D_r, K_r), K_r), D_r).double()  # (B, 6, 6)
@@ -223,9 +222,9 @@ def reference_iterations(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T, iterations, gamma
         _, weight = huber(residual, gamma)  # (B, 1, H, W)
         w = (S_r * sampled[:, C:] * weight * valid).reshape(B, H * W)  # (B, N) w_u
         r = residual.reshape(B, C, H * W).transpose(1, 2)  # (B, N, C) r_u
-        hessian = torch.einsum("bn,bnkl->bkl", w.double(), JTJ)  # (B, 6, 6) H
-        g = torch.einsum("bm,bmk->bk", (w[..., None] * r).reshape(B, -1).double(), J_rows)  # (B, 6), over the N C rows
-        delta = limit_step(solve(hessian, g, damping), metric, max_step * max(H, W))  # (B, 6)
+        hessian = torch.einsum("bn,bnkl->bkl", w, JTJ)  # (B, 6, 6) H
+        g = torch.einsum("bm,bmk->bk", (w[..., None] * r).reshape(B, -1), J_rows)  # (B, 6), over the N C rows
+        delta = limit_step(solve(hessian.double(), g.double(), damping), metric, max_step * max(H, W))  # (B, 6)
         T = (T.double() @ se3.exp(-delta)).to(F_r.dtype)
         iterates.append(T)
     return iterates

@@ -109,8 +109,7 @@ def _forward(iterations, settings, D_r, K_r, K_q, T, F_r, S_r, F_q, S_q):
     (:func:`_pixel_major`) with the ``Settings`` ``settings``: the iterates ``(K, B, 4, 4)``, ``H_k``
     ``(K, B, 6, 6)``, ``g_k`` ``(K, B, 6)`` and the step metric ``(B, 6, 6)``."""
     B = F_r.shape[0]
-    iterates = T.new_empty((iterations, B, 4, 4))
-    Hs, gs = (T.new_empty((iterations, B) + shape, dtype=torch.float64) for shape in ((6, 6), (6,)))  # summed in float64
+    iterates, Hs, gs = (T.new_empty((iterations, B) + shape) for shape in ((4, 4), (6, 6), (6,)))
     metric = T.new_empty(B, 6, 6)
     level_forward(*_numpy(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T), settings, iterates.numpy(), Hs.numpy(), gs.numpy(),
                   metric.numpy())

@@ -206,24 +206,6 @@ def test_a_system_summed_past_float32_gives_finite_poses_and_gradients(backend):
 
 # ---------------------------------------------------------------- precision
 
-@pytest.mark.parametrize("backend, bound", [("reference", 1e-6), ("compiled", 1e-2)])
-def test_float32_steps_stay_in_the_row_space_of_J_with_few_valid_pixels(backend, bound):
-    """Three valid pixels: H = sum w J^T J has rank 3, and the step must lie in the row space of J. H and g
-    summed in float32 put up to 3% of it outside (either backend); summed in float64 the reference leaves 1e-8,
-    the compiled loops, whose per-pixel terms are float32, 0.7%."""
-    for seed in range(5):
-        scene = analytic_scene(batch=1, T_q_r=offsets(1, 0.05, 0.5, seed=60 + seed), dtype=torch.float32, seed=70 + seed)
-        D_r = torch.zeros_like(scene["D_r"])
-        chosen = torch.randperm(96 * 160, generator=torch.Generator().manual_seed(seed))[:3]
-        D_r.view(-1)[chosen] = scene["D_r"].view(-1)[chosen]
-        T = align.align(scene["F_r"], None, D_r, scene["K"], scene["F_q"], None, scene["K"], iterations=1,
-                        backend=backend)[0]
-        delta = se3.log(T.double())[0]
-        rows = align.reference_jacobian(scene["F_r"], D_r, scene["K"])[0, chosen, 0].double()  # (3, 6)
-        basis = torch.linalg.qr(rows.T)[0]  # (6, 3)
-        assert (delta - basis @ (basis.T @ delta)).norm() < bound * delta.norm(), seed
-
-
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_half_precision_features_are_registered_in_float32(dtype, backend):

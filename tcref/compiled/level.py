@@ -33,17 +33,17 @@ nothing to :math:`H, g` and receive no gradient.
 ``tcref.camera``, ``tcref.warp`` and ``tcref.se3`` at each call): a compiled, cached function
 does not see a changed global.
 
-**Precision.** The loops over channels (but the Gram matrix :math:`G_u`, summed in float64) run
-in the inputs' dtype, as the reference does; the geometry (warp, footprint, Jacobians) is computed
-in float64 and stored in the dtype; :math:`H` and :math:`g` are summed in float64 (the matrix-vector
-products) and kept so for the 6×6 step; each pose is rounded to the dtype, so that the recorded
-iterates are the ones the next iteration used. The loops may reorder sums (``tcref.compiled.jit.FAST``):
+**Precision.** The loops over channels (but the Gram matrix :math:`G_u`, summed in float64) and
+the matrix-vector products run in the inputs' dtype, as the reference does; the geometry
+(warp, footprint, Jacobians) is computed in float64 and stored in the dtype; :math:`H` and
+:math:`g` are rounded to the dtype, and so is each pose, so that the recorded iterates are the
+ones the next iteration used. The loops may reorder sums (``tcref.compiled.jit.FAST``):
 results move by rounding, not more (float32 iterates within 5e-6 of the reference in
 ``tests/test_unrolled.py``), but their last digits depend on the CPU's vector width (CI runs
 the notebooks a second time with the loops built for a generic x86-64 CPU,
 ``NUMBA_CPU_NAME=generic``, to show that no stored output does).
 
-The first call in a process compiles (``tcref.compiled.jit.COST``), cached for the next processes
+The first call in a process compiles (about half a minute), cached for the next processes
 (``tcref.compiled.jit``).
 """
 
@@ -129,7 +129,7 @@ def level_forward(F_r, S_r, D_r, K_r, F_q, S_q, K_q, T_init, settings, iterates,
         F_q ``(B, H_q, W_q, C)``, S_q ``(B, 1, H_q, W_q)``, K_q ``(B, 3, 3)``: the query.
         T_init: ``(B, 4, 4)``.
         settings: :class:`Settings`.
-        iterates ``(K, B, 4, 4)``, Hs ``(K, B, 6, 6)`` and gs ``(K, B, 6)`` (float64), metrics ``(B, 6, 6)``:
+        iterates ``(K, B, 4, 4)``, Hs ``(K, B, 6, 6)``, gs ``(K, B, 6)``, metrics ``(B, 6, 6)``:
             written, the k-th iterate, the system :math:`H_k, g_k` solved to reach it, and
             the step metric of ``tcref.solver.limit_step``.
     """

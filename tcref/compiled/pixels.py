@@ -39,15 +39,13 @@ def add_scaled(out, a, scale):
 
 @jit(fast=True)
 def matvec(A, x):
-    """``A @ x`` ``(M,)`` for ``A`` ``(M, N)``, ``x`` ``(N,)``, multiplied and summed in float64 whatever their
-    dtype (float32 sums of few pixels put percents of a step outside the row space of :math:`J`). A loop, not
-    BLAS's ``gemv``: it runs on the calling thread only, and sums in the same order on every CPU of one vector
-    width."""
-    out = np.empty(A.shape[0])
+    """``A @ x`` ``(M,)`` for ``A`` ``(M, N)``, ``x`` ``(N,)``, summed in ``A``'s dtype. A loop, not BLAS's
+    ``gemv``: it runs on the calling thread only, and sums in the same order on every CPU of one vector width."""
+    out = np.empty(A.shape[0], A.dtype)
     for m in range(A.shape[0]):
-        total = 0.0
+        total = A.dtype.type(0)
         for n in range(A.shape[1]):
-            total += np.float64(A[m, n]) * np.float64(x[n])
+            total += A[m, n] * x[n]
         out[m] = total
     return out
 
