@@ -6,11 +6,11 @@ A value that cannot serve ends in a ``ValueError`` naming the option and what wa
 
 
 def check_counts(*checks):
-    """Check ``(option, value, least)`` triples: each ``value`` (``None``: left out) an integer >= ``least``.
+    """Check ``(option, value, least)`` triples: each ``value`` (``None``: left out) a count >= ``least``.
 
     Raises:
-        ValueError: for the first that is not, e.g. ``--threads: expected an integer >= 1, got 0``.
+        ValueError: for the first that is not, e.g. ``--threads: expected a count >= 1, got 0``.
     """
     for option, value, least in checks:
         if value is not None and value < least:
-            raise ValueError(f"{option}: expected an integer >= {least}, got {value}")
+            raise ValueError(f"{option}: expected a count >= {least}, got {value}")

@@ -148,7 +148,7 @@ def working_folder(request, tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("argv, names", [
-    (["demo", "--threads", "0"], ["--threads", "expected an integer >= 1, got 0"]),
+    (["demo", "--threads", "0"], ["--threads", "expected a count >= 1, got 0"]),
     (["demo", "--max-pairs", "-3"], ["--max-pairs", ">= 1, got -3"]),
     (["demo", "--max-pairs", "0"], ["--max-pairs", ">= 1, got 0"]),
     (["demo", "--max-triplets", "-1"], ["--max-triplets", ">= 0, got -1"]),

@@ -38,7 +38,7 @@ def test_pair_batches_collate_the_chosen_pairs_in_order():
 def test_cli_missing_data_folder(tmp_path, capsys):
     assert cli.main(["evaluate", "--data", str(tmp_path / "nowhere")]) == 2
     error = capsys.readouterr().err
-    assert "nowhere/manifest.json" in error and "make-data" in error
+    assert "nowhere: no such folder" in error and "manifest.json" in error and "make-data" not in error
 
 
 def test_cli_missing_and_wrong_checkpoints(tmp_path, capsys):

@@ -208,7 +208,7 @@ def test_two_process_torchrun_keeps_replicas_identical(tmp_path, triplet_weight)
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                str(driver), "train", "--out", str(tmp_path / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
                "--iterations", "2,2,1,1", "--micro-batch", "4", "--steps", "2", "--epoch-triplets", "16",
-               "--quiet", "--threads", "1", "--triplet-weight", triplet_weight]
+               "--quiet", "--threads", "1", "--triplet-weight", triplet_weight, "--init", "random"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -307,7 +307,7 @@ def test_an_existing_out_is_replaced_only_with_force_and_a_run_stopped_before_it
     dataset = PlaneTriplets(24)
     (tmp_path / "a").mkdir()
     uninterrupted, _ = run_main(tmp_path / "a", dataset)
-    assert "warning: the full loss from random weights diverges" in capsys.readouterr().err
+    assert "warning: the full loss from random weights diverged" in capsys.readouterr().err
     with pytest.raises(FileExistsError, match="--out .*net.pt .*net.csv already exist; --force"):
         run_main(tmp_path / "a", dataset)
     run_main(tmp_path / "a", dataset, "--force", "--steps", "1")
