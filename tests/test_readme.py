@@ -12,8 +12,9 @@ README = ROOT / "README.md"
 
 
 def test_the_readme_example_runs_pasted_into_a_plain_prompt_from_any_folder(tmp_path):
-    example, printed = re.search(r"```python\n(.*?)```\n\nIt prints\n\n```text\n(.*?)```", README.read_text(),
-                                 re.S).groups()
+    # the python block that the sentence "It prints" follows (a block holds no ``` of its own)
+    example, printed = re.search(r"```python\n((?:(?!```).)*)```\n\nIt prints\n\n```text\n(.*?)```",
+                                 README.read_text(), re.S).groups()
     environment = {**os.environ, "PYTHONPATH": str(ROOT)}  # this checkout's tcref
     # python -i reads stdin as the interactive prompt does: a statement after an indented block without a
     # blank line between them is a SyntaxError there, as it is when a reader pastes it
