@@ -83,7 +83,7 @@ def test_schedule_is_the_papers():
 def parse_options(tmp_path, *options):
     """The trainer's arguments for a small run writing ``tmp_path / "net.pt"``; later options win."""
     parser = argparse.ArgumentParser()
-    train.configure_parser(parser)
+    train_cli.configure_parser(parser)
     return parser.parse_args(["--out", str(tmp_path / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
                               "--iterations", ",".join(map(str, ITERATIONS)), "--micro-batch", "8",
                               "--epoch-triplets", "16", "--steps", "3", "--quiet", *options])
@@ -208,7 +208,7 @@ def test_two_process_torchrun_keeps_replicas_identical(tmp_path, triplet_weight)
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                str(driver), "train", "--out", str(tmp_path / "net.pt"), "--widths", ",".join(map(str, WIDTHS)),
                "--iterations", "2,2,1,1", "--micro-batch", "4", "--steps", "2", "--epoch-triplets", "16",
-               "--quiet", "--threads", "1", "--triplet-weight", triplet_weight]
+               "--quiet", "--threads", "1", "--triplet-weight", triplet_weight, "--init", "random"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parents[1])}
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -307,7 +307,7 @@ def test_an_existing_out_is_replaced_only_with_force_and_a_run_stopped_before_it
     dataset = PlaneTriplets(24)
     (tmp_path / "a").mkdir()
     uninterrupted, _ = run_main(tmp_path / "a", dataset)
-    assert "warning: the full loss from random weights diverges" in capsys.readouterr().err
+    assert "warning: the full loss from random weights diverged" in capsys.readouterr().err
     with pytest.raises(FileExistsError, match="--out .*net.pt .*net.csv already exist; --force"):
         run_main(tmp_path / "a", dataset)
     run_main(tmp_path / "a", dataset, "--force", "--steps", "1")
@@ -332,3 +332,9 @@ def test_train_defaults_to_one_thread_and_its_help_says_so():
     assert parser.parse_args(["--out", "x.pt"]).threads == 1
     assert "(default: 1;" in " ".join(parser.format_help().split())
     assert list(train_cli.LOSSES) == list(train.PHASES)
+
+
+def test_the_loop_does_not_import_its_command_line():
+    """``tcref.train_cli`` imports ``tcref.train`` (in ``main``), never the other way: no circle."""
+    code = "import sys, tcref.train; print('tcref.train_cli' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
