@@ -137,7 +137,11 @@ def read_middlebury(folder):
 
 def skimage_motorcycle():
     """The Middlebury 2014 *Motorcycle* pair as scikit-image ships it (741×500), with its docstring's calibration."""
-    from skimage.data import stereo_motorcycle  # a test and notebook dependency, not the package's
+    try:
+        from skimage.data import stereo_motorcycle  # an optional dependency: tcref's extra [real]
+    except ImportError:
+        raise ValueError("the Motorcycle pair comes with scikit-image, which is not installed: pip install "
+                         "scikit-image (pip install -e .[real]), or give a Middlebury folder") from None
 
     left, right, disparity = stereo_motorcycle()
     c = MOTORCYCLE

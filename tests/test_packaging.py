@@ -10,6 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DISTRIBUTIONS = {"torch": "torch", "numpy": "numpy", "cv2": "opencv-python-headless", "matplotlib": "matplotlib",
                  "tqdm": "tqdm", "numba": "numba"}  # module -> the distribution that provides it
+OPTIONAL = {"skimage": ("real", "scikit-image")}  # module -> (extra, distribution): imported where it is used
 
 
 def imported_modules():
@@ -28,8 +29,11 @@ def imported_modules():
 def test_the_package_states_ranges_for_what_it_imports_and_the_environment_pins_them():
     import tomllib
 
-    assert imported_modules() == set(DISTRIBUTIONS)
-    requirements = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert imported_modules() == set(DISTRIBUTIONS) | set(OPTIONAL)
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    for extra, distribution in OPTIONAL.values():
+        assert [re.split(r"[<>=!~ ]", r)[0] for r in project["optional-dependencies"][extra]] == [distribution]
+    requirements = project["dependencies"]
     names = [re.split(r"[<>=!~ ]", r)[0] for r in requirements]
     assert sorted(names) == sorted(DISTRIBUTIONS.values())  # scipy and the tools of the tests are not among them
     assert all(">=" in r and "==" not in r for r in requirements), requirements  # ranges, not pins
