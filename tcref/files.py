@@ -128,3 +128,29 @@ def read_checkpoint(path, map_location="cpu", expected=TRAIN_CHECKPOINT):
     if not isinstance(checkpoint, dict):
         raise ValueError(f"{path}: holds a {type(checkpoint).__name__}, not a dict; {expected}")
     return checkpoint
+
+
+def read_rgb(path, option):
+    """An image file a user names (``option`` says which, for the messages) as ``(H, W, 3)`` uint8 RGB: 8-bit, or
+    16-bit scaled to 8 bits; gray is repeated into three channels, alpha dropped.
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: naming it, when OpenCV cannot read it as an image.
+    """
+    import cv2
+    import numpy as np
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{option} {path}: no such image file")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None or image.ndim not in (2, 3):
+        raise ValueError(f"{option} {path}: not an image OpenCV can read (expected an RGB PNG or JPEG)")
+    if image.dtype == np.uint16:
+        image = (image // 257).astype(np.uint8)
+    if image.dtype != np.uint8:
+        raise ValueError(f"{option} {path}: {image.dtype} pixels; expected an 8- or 16-bit image")
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=2)
+    code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
+    return cv2.cvtColor(image, code)

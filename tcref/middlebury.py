@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from tcref.cascade import resize_depth, resize_image, resize_intrinsics
+from tcref.files import read_rgb
 
 # scikit-image's docstring of stereo_motorcycle: the calibration of its 4x-downsampled Middlebury 2014 pair
 MOTORCYCLE = dict(f=994.978, cx=311.193, cy=254.877, doffs=31.086, baseline_mm=193.001)
@@ -107,16 +108,6 @@ def read_pfm(path):
     return np.ascontiguousarray(image[..., 0] if channels == 1 else image, dtype=np.float32)
 
 
-def _read_rgb(path):
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such image")
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"{path}: not an image OpenCV can read (expected an 8-bit RGB PNG)")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
 def read_middlebury(folder):
     """A Middlebury 2014 scene folder (``im0.png``, ``im1.png``, ``disp0.pfm``, ``calib.txt``) as a :class:`StereoPair`.
 
@@ -126,7 +117,7 @@ def read_middlebury(folder):
     """
     folder = Path(folder)
     calib = read_calib(folder / "calib.txt")
-    left, right = _read_rgb(folder / "im0.png"), _read_rgb(folder / "im1.png")
+    left, right = read_rgb(folder / "im0.png", "Middlebury"), read_rgb(folder / "im1.png", "Middlebury")
     disparity = read_pfm(folder / "disp0.pfm")
     for name, image in (("im1.png", right), ("disp0.pfm", disparity)):
         if image.shape[:2] != left.shape[:2]:

@@ -4,6 +4,7 @@
 from pathlib import Path
 
 from tcref.files import check_output
+from tcref.options import check_counts
 
 CHECKPOINTS = ("models/ours.pt",)  # in the bundled data_small/: the 160x96 Ours, found from any folder
 
@@ -28,8 +29,7 @@ def main(args):
     from tcref import evaluate, floats, middlebury, real_bench
     from tcref.files import bundled_root, write_json
 
-    if args.threads < 1:
-        raise ValueError(f"--threads: expected >= 1, got {args.threads}")
+    check_counts(("--threads", args.threads, 1))
     torch.set_num_threads(args.threads)
     check_output(args.out, "--out")
     variants = tuple(real_bench.VARIANTS) if args.variants is None else tuple(args.variants.split(","))

@@ -9,7 +9,8 @@ and what it means, and writes a figure: the query warped into the reference befo
 
 from pathlib import Path
 
-from tcref.files import check_output
+from tcref.files import check_output, read_rgb
+from tcref.options import check_counts
 
 DEPTH_SCALE = 1000.0  # units per metre of a 16-bit depth PNG: millimetres (TUM RGB-D: 5000)
 FIGURE = "register.png"  # the figure's default name, in the working directory
@@ -49,27 +50,6 @@ def parse_intrinsics(text, option):
     if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
         raise ValueError(f"{option}: expected finite intrinsics with FX, FY > 0, got {text!r}")
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-
-
-def read_rgb(path, option):
-    """An image file as ``(H, W, 3)`` uint8 RGB (8-bit; 16-bit images are scaled to 8 bits)."""
-    import cv2
-    import numpy as np
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{option} {path}: no such image file")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None or image.ndim not in (2, 3):
-        raise ValueError(f"{option} {path}: not an image OpenCV can read (expected an RGB PNG or JPEG)")
-    if image.dtype == np.uint16:
-        image = (image // 257).astype(np.uint8)
-    if image.dtype != np.uint8:
-        raise ValueError(f"{option} {path}: {image.dtype} pixels; expected an 8- or 16-bit image")
-    if image.ndim == 2:
-        image = np.repeat(image[..., None], 3, axis=2)
-    code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
-    return cv2.cvtColor(image, code)
 
 
 def read_depth(path, scale):
@@ -173,8 +153,7 @@ def main(args):
 
     from tcref import registration as register
 
-    if args.threads < 1:
-        raise ValueError(f"--threads: expected >= 1, got {args.threads}")
+    check_counts(("--threads", args.threads, 1), ("--max-stages", args.max_stages, 1))
     torch.set_num_threads(args.threads)
     check_output(args.out, "--out")
     rgb_r, rgb_q = read_rgb(args.reference, "reference"), read_rgb(args.query, "query")
@@ -185,8 +164,6 @@ def main(args):
     K_r = parse_intrinsics(args.K, "--K")
     K_q = K_r if args.K_query is None else parse_intrinsics(args.K_query, "--K-query")
     networks = None if args.method == "sift_pnp" or args.checkpoint is None else register.load_networks(args.checkpoint)
-    if args.max_stages is not None and args.max_stages < 1:
-        raise ValueError(f"--max-stages: expected a count >= 1, got {args.max_stages}")
     result = register.register(rgb_r, depth_r, K_r, rgb_q, K_q, method=args.method, networks=networks,
                                max_stages=args.max_stages)
     print(describe(result, rgb_r.shape[:2], rgb_q.shape[:2]))

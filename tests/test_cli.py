@@ -119,7 +119,7 @@ def test_bench_finds_the_bundled_data_from_any_folder_and_checks_its_inputs_firs
 def test_help_states_defaults_and_imports_no_torch():
     """``<command> --help`` answers without importing torch (which takes seconds), and bench's help
     gives its defaults and how long it runs."""
-    for command in ("train", "evaluate", "bench", "demo", "make-data"):
+    for command in cli.COMMANDS:
         probe = (f"import sys\nfrom tcref import __main__\ntry:\n    __main__.main([{command!r}, '--help'])\n"
                  f"except SystemExit:\n    pass\nprint('torch' in sys.modules, file=sys.stderr)")
         result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
