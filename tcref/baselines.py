@@ -289,26 +289,29 @@ def direct_pyramids(name, networks, rgb_r, rgb_q):
 
 
 def cascade_pose(name, networks, rgb_r, depth_r, K_r, rgb_q, K_q, iterations=ITERATIONS, T_keypoints=None,
-                 sizes=None):
+                 sizes=None, refine_iterations=None):
     """Direct method ``name`` through the cascade over input sizes (``tcref.cascade``), from the trained size of
     its features up to the pair's, from the identity; with ``T_keypoints`` ``(B, 4, 4)`` also the last stage alone
     from it, guarded, and per pair the end of lower cost per valid pixel (as :func:`keypoints_and_direct`).
     ``sizes``: the stages' ``(H, W)``, default ``tcref.cascade.stage_sizes``'s (``[tcref.cascade.round_size(H, W)]``
-    is the plain pyramid at the pair's size, resized to multiples of 16 where it must).
+    is the plain pyramid at the pair's size, resized to multiples of 16 where it must); ``refine_iterations``: the
+    counts of the stages after the first (``tcref.cascade.align_cascade``), and of the keypoints' run.
     Returns :func:`direct_pose`'s ``(T_q_r float64, failed, scores)`` and ``(B,)`` bool, True where the end kept
     started at the keypoints' pose."""
     sizes = cascade.stage_sizes(tuple(rgb_r.shape[-2:]), trained_size(name, networks)) if sizes is None else sizes
     features = [lambda r, q: direct_pyramids(name, networks, r, q)] * len(sizes)
-    iterates, inputs = cascade.align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, iterations=iterations)[-1]
+    iterates, inputs = cascade.align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, iterations=iterations,
+                                             refine_iterations=refine_iterations)[-1]
+    last = iterations if len(sizes) == 1 or refine_iterations is None else refine_iterations
     level_0 = cascade.level_0(inputs)
     if T_keypoints is not None:  # the last stage's features again, from the keypoints' pose
-        guarded = align.align_pyramid(*inputs, T_init=T_keypoints.float(), iterations=iterations, guard=cost_guard)
+        guarded = align.align_pyramid(*inputs, T_init=T_keypoints.float(), iterations=last, guard=cost_guard)
         with torch.no_grad():
             keep = mean_cost(*level_0, guarded[-1])[0] < mean_cost(*level_0, iterates[-1])[0]  # (B,) ties: identity
         iterates = [torch.where(keep[:, None, None], T_k, T_i) for T_i, T_k in zip(iterates, guarded)]
     else:
         keep = torch.zeros(len(iterates[-1]), dtype=torch.bool)
-    scores = confidence.alignment_confidence(*level_0, iterates, iterations)
+    scores = confidence.alignment_confidence(*level_0, iterates, last)
     return iterates[-1].double(), torch.zeros(len(iterates[-1]), dtype=torch.bool), scores, keep
 
 

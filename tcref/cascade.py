@@ -107,7 +107,7 @@ def stage_sizes(size, trained_size, max_stages=None, multiple=MULTIPLE):
 
 
 def align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, T_init=None, iterations=STAGE_ITERATIONS,
-                  guard=None):
+                  guard=None, refine_iterations=None):
     r"""Register a pair at each of ``sizes`` in turn, each stage from the last pose of the one before.
 
     Args:
@@ -119,7 +119,8 @@ def align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, T_init=None,
         sizes: the reference's size ``(H', W')`` at each stage, smallest first (:func:`stage_sizes`); the query is
             resized by the same factors.
         T_init: ``(B, 4, 4)`` the first stage's start; ``None`` for the identity.
-        iterations: ``align_pyramid``'s counts at every stage, coarsest level first.
+        iterations: ``align_pyramid``'s counts at the first stage, coarsest level first.
+        refine_iterations: its counts at every later stage; ``None``: ``iterations``.
         guard: ``align_pyramid``'s guard, at every stage.
 
     Returns:
@@ -139,7 +140,7 @@ def align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, T_init=None,
         raise ValueError(f"features: expected one function per stage ({len(sizes)}), got {len(per_stage)}")
     (H, W), (H_q, W_q) = rgb_r.shape[-2:], rgb_q.shape[-2:]
     T, stages = T_init, []
-    for (height, width), stage_features in zip(sizes, per_stage):
+    for stage, ((height, width), stage_features) in enumerate(zip(sizes, per_stage)):
         sx, sy = width / W, height / H
         query_size = round_size(H_q * sy, W_q * sx)
         r, q = resize_image(rgb_r, (height, width)), resize_image(rgb_q, query_size)
@@ -148,7 +149,8 @@ def align_cascade(features, rgb_r, depth_r, K_r, rgb_q, K_q, sizes, T_init=None,
         K_q_s = resize_intrinsics(K_q, query_size[1] / W_q, query_size[0] / H_q)
         F_r, S_r, F_q, S_q = stage_features(r, q)
         inputs = (F_r, S_r, D.float(), K_r_s.float(), F_q, S_q, K_q_s.float())
-        iterates = align.align_pyramid(*inputs, T_init=T, iterations=iterations, guard=guard)
+        counts = iterations if stage == 0 or refine_iterations is None else refine_iterations
+        iterates = align.align_pyramid(*inputs, T_init=T, iterations=counts, guard=guard)
         stages.append((iterates, inputs))
         T = iterates[-1]
     return stages

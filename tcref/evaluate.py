@@ -76,6 +76,9 @@ def load_networks(paths):
 def size_warnings(root, networks, factor=1.5):
     """One line for each network that would run on the images of dataset ``root`` at a size more than ``factor``
     times (or less than ``1 / factor`` of) the size it was trained at, without the cascade."""
+    nets = [net for entry in networks.values() for net in (entry if isinstance(entry, tuple) else (entry,))]
+    if all(net.image_size is None for net in nets):  # no network records its size (or none is loaded)
+        return []
     from tcref.data import load_manifest
 
     W, H = load_manifest(root)["image_size"]
@@ -129,7 +132,7 @@ def schedule_key(iterations):
 
 
 def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATIONS, guard=False, starts=None,
-              cascade=False):
+              cascade=False, refine=None):
     """Every method on a batch: ``{name: (T_q_r (B, 4, 4), failed (B,), scores, saliency_r, saliency_q)}``; with
     ``T_true`` also the ceiling, ``{name: {schedule key: T_q_r}}`` of every direct method started at the truth.
     ``guard``: the direct methods run ``align_pyramid`` with its guard; ``starts`` ``(K, 4, 4)``: from these
@@ -151,7 +154,8 @@ def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATI
                                                                                   q["rgb"], q["K"]))[0]
             if cascade:
                 out[name] = baselines.cascade_pose(direct, networks, r["rgb"], r["depth"].float(), r["K"].float(),
-                                                   q["rgb"], q["K"].float(), iterations, T_keypoints)[:3] + (None, None)
+                                                   q["rgb"], q["K"].float(), iterations, T_keypoints,
+                                                   refine_iterations=refine)[:3] + (None, None)
             else:
                 out[name] = baselines.keypoints_and_direct(T_keypoints, F_r, S_r, r["depth"].float(), r["K"].float(),
                                                            F_q, S_q, q["K"].float(), iterations) + (None, None)
@@ -159,7 +163,7 @@ def _register(methods, networks, r, q, T_true=None, iterations=baselines.ITERATI
         inputs = (F_r, S_r, r["depth"].float(), r["K"].float(), F_q, S_q, q["K"].float())
         if cascade:
             registered = baselines.cascade_pose(name, networks, r["rgb"], r["depth"].float(), r["K"].float(), q["rgb"],
-                                                q["K"].float(), iterations)[:3]
+                                                q["K"].float(), iterations, refine_iterations=refine)[:3]
         else:
             registered = baselines.direct_pose(*inputs, iterations=iterations, guard=guard, starts=starts)
         out[name] = registered + ((S_r, S_q) if name in networks else (None, None))
@@ -202,7 +206,8 @@ def network_accuracy(net, pairs, pair_ids, batch_size=16, iterations=baselines.I
 
 
 def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=None, batch_size=16, progress=True,
-                  fallback=None, iterations=baselines.ITERATIONS, guard=False, multistart=False, cascade=False):
+                  fallback=None, iterations=baselines.ITERATIONS, guard=False, multistart=False, cascade=False,
+                  cascade_iterations=None):
     """Relocalize the test pairs (and register the test triplets) of ``root`` with every method.
 
     Args:
@@ -227,6 +232,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         cascade: the direct methods and the combinations run the cascade over input sizes
             (``tcref.baselines.cascade_pose``, ``tcref.cascade``) from the size their features were made for up to
             the dataset's, a deviation from the paper; not with ``guard`` or ``multistart``.
+        cascade_iterations: the counts of the cascade's stages after the first (``None``: ``iterations``).
 
     Returns:
         the ``results.json`` dict (module docstring).
@@ -272,7 +278,8 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         keys = [tuple(frame_keys(pairs.pairs[i])) for i in batch]  # (key r, key q)
         for key, error in zip(("t_m", "r_deg"), pose_errors(torch.eye(4, dtype=torch.float64).expand_as(T_true), T_true)):
             start_errors[key] += error.tolist()
-        registered, from_truth = _register(methods, networks, r, q, T_true, iterations, guard, starts, cascade)
+        registered, from_truth = _register(methods, networks, r, q, T_true, iterations, guard, starts, cascade,
+                                           cascade_iterations)
         for name, (T, failed, scores, S_r, S_q) in registered.items():
             done[name].update(zip(keys, T))
             t, rot = pose_errors(T, T_true)
@@ -308,7 +315,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
         if wanted:
             r, q = collate_frames([f[0] for f in wanted.values()]), collate_frames([f[1] for f in wanted.values()])
             for name, (T, _, _, _, _) in _register(methods, networks, r, q, iterations=iterations, guard=guard,
-                                                   starts=starts, cascade=cascade)[0].items():
+                                                   starts=starts, cascade=cascade, refine=cascade_iterations)[0].items():
                 done[name].update(zip(wanted, T))
         T_r0_r1 = torch.stack([torch.as_tensor(item["T_r0_r1"], dtype=torch.float64) for item in items])
         T_q_r0 = torch.stack([torch.as_tensor(item["T_q_r0"], dtype=torch.float64) for item in items])
@@ -333,6 +340,7 @@ def run_benchmark(root, networks, methods=None, max_pairs=None, max_triplets=Non
     results["guard"] = guard
     results["starts"] = len(starts) if multistart else 1
     results["cascade"] = cascade
+    results["cascade_iterations"] = list(cascade_iterations or iterations) if cascade else None
     results["fallback"] = {f"{m}+fallback": {"score": score, "threshold": threshold}
                            for m, (score, threshold) in fallback.items()}
     return {"test_pairs": len(pairs), "test_triplets": len(triplets), **results}

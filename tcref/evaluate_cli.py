@@ -45,20 +45,23 @@ def configure_parser(parser):
                              "the size their network was trained at, then twice that, up to the data's size, each "
                              "stage from the pose of the one before (tcref.cascade); give two checkpoints of one "
                              "kind trained at different sizes to use each at the stages nearest its size")
+    parser.add_argument("--cascade-iterations", metavar="COUNTS",
+                        help="with --cascade: the iterations per level of its stages after the first, coarsest "
+                             "first (default: --iterations)")
     parser.add_argument("--fallback", nargs="+", default=[], metavar="METHOD:SCORE:THRESHOLD",
                         help="also report METHOD answering the identity where its confidence SCORE (cost, valid, "
                              "levels; inliers for PnP) is below THRESHOLD, e.g. ours:cost:-0.05")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def parse_iterations(text):
+def parse_iterations(text, option="--iterations"):
     """``"0,12,8,4"`` -> ``(0, 12, 8, 4)`` (``--iterations``: counts per level, coarsest first)."""
     try:
         iterations = tuple(int(x) for x in text.split(","))
     except ValueError:
         iterations = ()
     if len(iterations) != len(ITERATIONS) or min(iterations) < 0 or not any(iterations):
-        raise ValueError(f"--iterations: expected {len(ITERATIONS)} counts >= 0, coarsest level first, "
+        raise ValueError(f"{option}: expected {len(ITERATIONS)} counts >= 0, coarsest level first, "
                          f"not all 0, e.g. 16,12,8,4; got {text!r}")
     return iterations
 
@@ -99,6 +102,8 @@ def main(args):
     out = Path(args.out or data / "results")
     check_output(out, "--out", folder=True)
     iterations, fallback = parse_iterations(args.iterations), parse_fallback(args.fallback)
+    cascade_iterations = None if args.cascade_iterations is None else parse_iterations(args.cascade_iterations,
+                                                                                       "--cascade-iterations")
     methods = parse_methods(args.methods)
     checkpoints = args.checkpoint
     if checkpoints is None:  # the bundled networks, from any folder
@@ -110,7 +115,8 @@ def main(args):
     print(floats.describe())
     results = evaluate.run_benchmark(data, networks, methods, args.max_pairs, args.max_triplets, args.batch_size,
                                      progress=not args.quiet, fallback=fallback, iterations=iterations,
-                                     guard=args.guard, multistart=args.multistart, cascade=args.cascade)
+                                     guard=args.guard, multistart=args.multistart, cascade=args.cascade,
+                                     cascade_iterations=cascade_iterations)
     print(report.format_table(results))
     if results["ceiling"]:
         print(report.format_ceiling(results))

@@ -116,6 +116,7 @@ class FeatureSaliencyNet(nn.Module):
             raise ValueError(f"widths: expected 5 positive channel counts, got {widths}")
         self.config = {"widths": widths, "feature_channels": int(feature_channels),
                        "freeze_encoder": bool(freeze_encoder)}
+        self.image_size = None  # (H, W) of the images it was trained at, where its checkpoint says (load)
         self.encoder = Encoder(widths)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
