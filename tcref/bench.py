@@ -220,27 +220,26 @@ def measure_register(args):
     """ms of ``tcref.register`` (SIFT + Ours through the cascade, and Ours alone) on one 640×480 pair, one thread,
     beside one plain registration at that size (the network and the pyramid at 640×480) and each part: the
     network at each stage's size, SIFT + PnP, each stage's pyramid; interleaved, with the ratios to the plain one.
-    The pair is :func:`analytic_scene`'s texture as RGB (its three first channels), with the bundled 160×96 Ours."""
+    The pair is :func:`analytic_scene`'s texture as RGB (its three first channels), with register's bundled networks."""
     from tcref import baselines, cascade
-    from tcref.files import bundled_root
     from tcref.registration import load_networks, register_tensors
 
     torch.set_num_threads(1)
     scene = analytic_scene(batch=1, channels=3, height=480, width=640, dtype=torch.float32, seed=1)
     pair = (scene["F_r"], scene["D_r"], scene["K"], scene["F_q"], scene["K"])
-    networks = load_networks([bundled_root() / "models" / "ours.pt"])
-    net = networks[0]
-    sizes = cascade.stage_sizes((480, 640), net.image_size)
+    networks = load_networks()
+    sizes = cascade.stage_sizes((480, 640), networks[0].image_size)
     runs = {"sift_ours": lambda: register_tensors(*pair, networks, "sift_ours"),
             "ours": lambda: register_tensors(*pair, networks, "ours"),
             "sift_ours_2_stages": lambda: register_tensors(*pair, networks, "sift_ours", max_stages=2),
-            "one_registration_640x480": lambda: baselines.cascade_pose("ours", {"ours": net}, *pair, sizes=sizes[-1:]),
+            "one_registration_640x480": lambda: baselines.cascade_pose("ours", {"ours": networks}, *pair, sizes=sizes[-1:]),
             "sift_pnp": lambda: baselines.sift_pnp(*pair)}
     for height, width in sizes:
+        net = baselines.network_at(networks, (height, width))
         r, q = cascade.resize_image(pair[0], (height, width)), cascade.resize_image(pair[3], (height, width))
         F_r, S_r, F_q, S_q = baselines.network_outputs(net, r, q)
         D, K = cascade.resize_depth(pair[1], (height, width)), cascade.resize_intrinsics(pair[2], width / 640, height / 480)
-        runs[f"network_{width}x{height}"] = lambda r=r, q=q: baselines.network_outputs(net, r, q)
+        runs[f"network_{width}x{height}"] = lambda r=r, q=q, net=net: baselines.network_outputs(net, r, q)
         runs[f"pyramid_{width}x{height}"] = lambda inputs=(F_r, S_r, D, K, F_q, S_q, K): align.align_pyramid(*inputs)
     ms = _interleaved(runs, args.baseline_repeats, 1)
     plain = ms["one_registration_640x480"]

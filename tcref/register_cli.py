@@ -31,7 +31,7 @@ def configure_parser(parser):
                              "alone; sift_pnp: the keypoints alone")
     parser.add_argument("--checkpoint", nargs="+", metavar="PATH",
                         help="networks for the cascade, each used at the stages nearest the size it was trained "
-                             "at (default: the bundled data_small/models/ours.pt, the 160x96 Ours)")
+                             "at (default: the bundled data_small/models/ours.pt and scale2/ours_320x192_long.pt)")
     parser.add_argument("--max-stages", type=int, metavar="N",
                         help="at most N stages of the cascade, the smallest: faster, the answer from a smaller image "
                              "(default: up to the input's size)")

@@ -29,7 +29,7 @@ from tcref import baselines, cascade
 from tcref.files import bundled_root
 
 METHODS = ("sift_ours", "ours", "sift_pnp")  # register's methods, the default first
-NETWORKS = ("models/ours.pt",)  # in the bundled data_small/: the 160x96 Ours (see load_networks)
+NETWORKS = ("models/ours.pt", "models/scale2/ours_320x192_long.pt")  # in the bundled data_small/: 160x96, 320x192
 
 
 class Registration(NamedTuple):
@@ -44,9 +44,10 @@ class Registration(NamedTuple):
 
 def load_networks(paths=None):
     """The networks of the cascade, a tuple smallest first, each with the ``image_size`` it was trained at
-    (default ``NETWORKS``, the bundled 160×96 Ours, found from any folder: with the 320×192 network beside it for
-    the stages near 320×192, the cascade relocalized fewer pairs, ``data_small/models/FINDINGS.md``). At each
-    stage the cascade uses the one trained nearest the stage's size (``tcref.baselines.network_at``)."""
+    (default ``NETWORKS``, found from any folder: the bundled 160×96 Ours and the 320×192 network, with which
+    SIFT + Ours through the cascade relocalized more pairs than with the 160×96 one alone, on the validation town
+    at 640×384 and on the real pair's lighting variants, ``data_small/models/FINDINGS.md``). At each stage the
+    cascade uses the one trained nearest the stage's size (``tcref.baselines.network_at``)."""
     from tcref.net import FeatureSaliencyNet
 
     paths = [bundled_root() / path for path in NETWORKS] if paths is None else list(paths)

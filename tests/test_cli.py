@@ -223,12 +223,16 @@ def test_make_data_workers_leave_ctrl_c_to_the_parent():
 
     from tcref.synth import cli as make_data, writer
 
-    pool = writer._pool(1)
-    try:
-        assert pool.apply(signal.getsignal, (signal.SIGINT,)) == signal.SIG_IGN
+    launched_with = signal.signal(signal.SIGINT, signal.default_int_handler)  # as at a terminal (a background job
+    try:                                                                     # starts with Ctrl-C ignored)
+        pool = writer._pool(1)
+        try:
+            assert pool.apply(signal.getsignal, (signal.SIGINT,)) == signal.SIG_IGN
+        finally:
+            pool.terminate()
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the parent's own, restored
     finally:
-        pool.terminate()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the parent's own, restored
+        signal.signal(signal.SIGINT, launched_with)
     assert "nothing was written to town" in make_data.interrupted(argparse.Namespace(out="town"))
 
 
