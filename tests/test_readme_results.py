@@ -155,3 +155,22 @@ def test_every_bundled_file_is_in_the_findings_index():
 @pytest.mark.parametrize("document", ["README.md", "data_small/models/README.md", "data_small/models/FINDINGS.md"])
 def test_no_tracker_numbers(document):
     assert not re.search(r"(?<![\w&])#\d+\b", (ROOT / document).read_text()), document
+
+
+def test_the_front_page_real_image_and_cascade_numbers_are_the_bundled_results():
+    text = " ".join((ROOT / "README.md").read_text().split())
+    real, two = results("real/results.json")["by_variant"]["as shot"], results("real/two_networks.json")["by_variant"]["as shot"]
+    sentence = text[text.index("**On real images**"):text.index("(FINDINGS)")]
+    numbers = re.search(r"registers (\d+) within 19.3 mm \(median ([\d.]+) mm\), SIFT \+ PnP (\d+) \(([\d.]+) mm\), "
+                        r"the bundled 160×96 Ours (\d+) through the cascade and (\d+) in one stage", sentence).groups()
+    assert int(numbers[0]) == two["sift_ours+cascade"]["within"]
+    assert float(numbers[1]) == round(two["sift_ours+cascade"]["median_mm"], 1)
+    assert int(numbers[2]) == real["sift_pnp"]["within"] and float(numbers[3]) == round(real["sift_pnp"]["median_mm"], 1)
+    assert (int(numbers[4]), int(numbers[5])) == (real["ours+cascade"]["within"], real["ours"]["within"])
+    one, cascade, pnp = (float(x) for x in re.search(r"from ([\d.]+)% to ([\d.]+)%, below SIFT \+ PnP's ([\d.]+)%",
+                                                     sentence).groups())
+    check_rate(one, results("scale4/validation/results.json")["methods"]["ours"]["success@0.25"], "ours, 640x384")
+    cascaded = results("scale4/validation/cascade_two_networks.json")
+    check_rate(cascade, cascaded["methods"]["ours"]["success@0.25"], "ours, the cascade at 640x384")
+    assert cascaded["cascade"] is True
+    check_rate(pnp, results("scale4/validation/cascade_160x96.json")["methods"]["sift_pnp"]["success@0.25"], "sift_pnp")
